@@ -1,0 +1,93 @@
+"""Shared fixtures: small recordings in the paper's format that the tests write themselves."""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REFERENCE = Path(__file__).resolve().parents[1].parent / "shared" / "reference"
+REFERENCE_TABLE = REFERENCE / "carla_level1_annotations_head60.tsv"
+
+
+def write_synthetic_recording(out: Path, n_frames: int = 80, seed: int = 0, dt: float = 0.5,
+                              image_size: tuple[int, int] = (800, 600)) -> Path:
+    """A drive along a gentle S-curve with a stop in the middle, in the paper's format.
+
+    The frames are a crude BEV drawing (road edges and dashes that move with the ego, and a
+    'pedestrian' block ahead while the ego is about to stop) so the images carry the signal a
+    model can learn from. Positions are written in CARLA's left-handed convention.
+    """
+    import cv2
+
+    from edgetraj.recording import write_recording
+
+    rng = np.random.default_rng(seed)
+    out.mkdir(parents=True, exist_ok=True)
+    t = 1_658_834_923.0 + np.cumsum(dt + rng.uniform(-0.05, 0.1, n_frames))
+    # speed profile (m/s): cruise at ~8.3 (30 km/h), stop around the middle, go again
+    tt = t - t[0]
+    mid = tt[n_frames // 2]
+    speed = 8.3 * np.clip(np.abs(tt - mid) / 6.0, 0, 1)
+    yaw_rate = 0.08 * np.sin(tt / 8.0)  # rad/s, right-handed (CCW +)
+    heading = np.concatenate([[0.0], np.cumsum(yaw_rate[1:] * np.diff(tt))])
+    step = speed[1:] * np.diff(tt)
+    x = np.concatenate([[100.0], 100.0 + np.cumsum(step * np.cos(heading[1:]))])
+    y_rh = np.concatenate([[50.0], 50.0 + np.cumsum(step * np.sin(heading[1:]))])
+    w, h = image_size
+    names = []
+    for i in range(n_frames):
+        img = np.full((h, w, 3), 90, np.uint8)
+        cv2.rectangle(img, (0, h // 2 - 120), (w, h // 2 + 120), (60, 60, 60), -1)
+        off = int((np.sum(step[:i]) * 26.67) % 120)
+        for u in range(-off, w, 120):
+            cv2.line(img, (u, h // 2), (u + 60, h // 2), (255, 255, 255), 6)
+        if 0 < mid - tt[i] < 6.0:  # a pedestrian ahead while the ego slows for it
+            u = int(w / 2 + (mid - tt[i]) * 4.0 * 26.67 / 2)
+            cv2.rectangle(img, (min(u, w - 20), h // 2 - 40), (min(u + 20, w), h // 2 + 40),
+                          (0, 0, 255), -1)
+        cv2.rectangle(img, (w // 2 - 60, h // 2 - 25), (w // 2 + 60, h // 2 + 25), (200, 80, 0), -1)
+        name = f"{i}.png"
+        cv2.imwrite(str(out / name), img)
+        names.append(name)
+    cols = {
+        "Frame": np.arange(3587, 3587 + n_frames),
+        "Timestamp": t,
+        "x_vehicle_coordinates": x,
+        "y_vehicle_coordinates": -y_rh,  # CARLA is left-handed
+        "z_vehicle_coordinates": np.zeros(n_frames),
+        "speed_vehicle": speed * 3.6,
+        "steering_angle": np.zeros(n_frames),
+        "imu_X": np.zeros(n_frames), "imu_Y": np.zeros(n_frames), "imu_Z": np.full(n_frames, 9.81),
+        "gyr_X": np.zeros(n_frames), "gyr_Y": np.zeros(n_frames), "gyr_Z": -yaw_rate,
+        "ImageName": names,
+    }
+    return write_recording(out, cols)
+
+
+@pytest.fixture(scope="session")
+def synthetic_recording(tmp_path_factory) -> Path:
+    """A read-only 80-frame recording shared by the tests (copy it before changing it)."""
+    out = tmp_path_factory.mktemp("rec") / "synthetic"
+    write_synthetic_recording(out, n_frames=80, seed=0)
+    return out
+
+
+@pytest.fixture
+def recording_copy(synthetic_recording, tmp_path) -> Path:
+    dst = tmp_path / "rec"
+    shutil.copytree(synthetic_recording, dst)
+    return dst
+
+
+@pytest.fixture
+def reference_table() -> Path:
+    if not REFERENCE_TABLE.is_file():
+        pytest.skip(f"reference sample not found at {REFERENCE_TABLE}")
+    return REFERENCE_TABLE
+
+
+__all__ = ["write_synthetic_recording", "REFERENCE_TABLE", "math"]
