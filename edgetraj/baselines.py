@@ -1,0 +1,56 @@
+"""Kinematic baselines from odometry (numpy only), on the same windows as the model.
+
+Both use only what the car knew at the last past frame, in its own ego frame:
+- constant velocity (CV): the velocity of the last past step (past positions, finite
+  difference), held for the whole horizon;
+- constant turn rate and velocity (CTRV): the same speed, and the yaw rate of the last past
+  step (heading change over time), held.
+Velocity comes from the positions rather than the speed column because in the paper's data
+the speed column disagrees with the motion (16.8 km/h where positions move 1.4 km/h).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _last_step(past: np.ndarray, t_past: np.ndarray):
+    """Speed (m/s) and yaw rate (rad/s) from the last two steps of each window's past."""
+    d1 = past[:, -1] - past[:, -2]
+    dt1 = np.maximum(t_past[:, -1] - t_past[:, -2], 1e-3)
+    speed = np.linalg.norm(d1, axis=-1) / dt1
+    if past.shape[1] >= 3:
+        d0 = past[:, -2] - past[:, -3]
+        dt0 = np.maximum(t_past[:, -2] - t_past[:, -3], 1e-3)
+        moving = (np.linalg.norm(d0, axis=-1) > 0.05) & (np.linalg.norm(d1, axis=-1) > 0.05)
+        dh = np.arctan2(d1[:, 1], d1[:, 0]) - np.arctan2(d0[:, 1], d0[:, 0])
+        dh = (dh + np.pi) % (2 * np.pi) - np.pi
+        yaw_rate = np.where(moving, dh / (0.5 * (dt0 + dt1)), 0.0)
+    else:
+        yaw_rate = np.zeros(len(past))
+    # direction of travel in the ego frame (the ego frame's heading is the motion's already,
+    # up to noise); a standing car keeps heading 0
+    heading = np.where(np.linalg.norm(d1, axis=-1) > 0.05, np.arctan2(d1[:, 1], d1[:, 0]), 0.0)
+    return speed, yaw_rate, heading
+
+
+def constant_velocity(past, t_past, offsets) -> np.ndarray:
+    speed, _, heading = _last_step(past, t_past)
+    s = speed[:, None] * offsets[None, :]
+    return np.stack([s * np.cos(heading)[:, None], s * np.sin(heading)[:, None]], axis=-1)
+
+
+def constant_turn_rate(past, t_past, offsets) -> np.ndarray:
+    speed, w, heading = _last_step(past, t_past)
+    tt = offsets[None, :]
+    w = w[:, None]
+    v = speed[:, None]
+    h0 = heading[:, None]
+    small = np.abs(w) < 1e-4
+    wsafe = np.where(small, 1.0, w)
+    x = np.where(small, v * tt * np.cos(h0), v / wsafe * (np.sin(h0 + wsafe * tt) - np.sin(h0)))
+    y = np.where(small, v * tt * np.sin(h0), -v / wsafe * (np.cos(h0 + wsafe * tt) - np.cos(h0)))
+    return np.stack([x, y], axis=-1)
+
+
+BASELINES = {"constant_velocity": constant_velocity, "constant_turn_rate": constant_turn_rate}

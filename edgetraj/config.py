@@ -1,0 +1,202 @@
+"""Configuration as plain dataclasses: defaults here, a TOML file on top, `--set` on top of that.
+
+    [data]                      [model]                     [train]
+    n_past = 5                  lstm_layers = 2             epochs = 20
+    ...                         ...                         ...
+
+Every field can be overridden on the command line with `--set section.field=value`. The
+resolved config is saved with each run (config.json) so a run is reproducible on its own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tomllib
+
+from edgetraj.errors import EdgetrajError
+
+
+@dataclass
+class DataConfig:
+    # n past frames in, H future positions out at fixed offsets dt, 2*dt, ..., H*dt seconds.
+    # At 30 km/h the ego covers 4.2 m per 0.5 s, so H=5 (2.5 s, ~21 m) reaches just past the
+    # 15 m the camera sees ahead: the last offsets are where the image still says something
+    # (a pedestrian on the zebra ahead) that odometry cannot.
+    n_past: int = 5
+    horizon: int = 5
+    dt: float = 0.5
+    # Model input: frames resized once from 800x600, keeping 4:3.
+    image_width: int = 128
+    image_height: int = 96
+    # 60/20/20 by contiguous time blocks; the recording is cut into `split_blocks` chunks,
+    # each split 60/20/20 in time order, so every split sees the whole route while no window
+    # straddles a boundary (windows that would are dropped: no leakage).
+    split: tuple[float, float, float] = (0.6, 0.2, 0.2)
+    split_blocks: int = 5
+
+
+@dataclass
+class ModelConfig:
+    # Encoder: 4x4 stride-4 patchify stem, then strided 3x3 convs (no MaxPool), a 1x1
+    # squeeze and a flatten (keeps *where* things are, which a global pool would discard:
+    # the ego's own motion is only visible as the scene shifting between frames).
+    stem_channels: int = 32
+    conv_channels: tuple[int, ...] = (64, 128, 256)
+    conv_strides: tuple[int, ...] = (1, 2, 2)
+    squeeze_channels: int = 32  # 0: global average pool instead of squeeze + flatten
+    enc_fc1: int = 512   # paper: 256-1024
+    enc_fc2: int = 256   # paper: 256-1024
+    lstm_hidden: int = 128  # paper: 100-200
+    lstm_layers: int = 2    # paper: 1-4
+    lstm_dropout: float = 0.3  # paper: 0.25-0.4 (between LSTM layers)
+    head_fc1: int = 256  # paper: 64-512
+    head_fc2: int = 128  # paper: 64-512
+    fc_dropout: float = 0.1  # paper: 0.05-0.25
+    # Optional odometry (speed m/s, yaw rate rad/s per past frame) fused before the LSTM.
+    # Off by default: the paper's claim is images only.
+    odometry: bool = False
+
+
+@dataclass
+class TrainConfig:
+    batch_size: int = 50  # paper: 50/75/100
+    epochs: int = 20      # paper: 10-40
+    optimizer: str = "adam"  # adam | nadam
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    patience: int = 6     # early stopping on validation loss
+    seed: int = 0
+    threads: int = 2
+    # Small random shifts of the whole window's frames (pixels at model resolution); helps
+    # a model trained on a few hundred windows. 0 disables.
+    augment_shift_px: int = 0
+
+
+@dataclass
+class Config:
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "config") -> Config:
+        cfg = cls()
+        apply_dict(cfg, d, source)
+        return cfg
+
+
+def _section(cfg: Config, name: str, source: str):
+    if name not in {f.name for f in dataclasses.fields(cfg)}:
+        raise EdgetrajError(f"{source}: unknown section [{name}] (expected data, model, train)")
+    return getattr(cfg, name)
+
+
+def _coerce(value, current, where: str):
+    """Convert `value` to the type of the field's current value (tuples from lists too)."""
+    typ = type(current)
+    try:
+        if isinstance(current, bool):
+            if isinstance(value, str):
+                if value.lower() in ("1", "true", "yes", "on"):
+                    return True
+                if value.lower() in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            if not isinstance(value, bool):
+                raise ValueError(value)
+            return value
+        if isinstance(current, tuple):
+            if isinstance(value, str):
+                value = [v for v in value.strip("()[] ").split(",") if v.strip()]
+            elem = type(current[0]) if current else float
+            return tuple(elem(v) for v in value)
+        if isinstance(current, int) and isinstance(value, float) and not value.is_integer():
+            raise ValueError(value)
+        return typ(value)
+    except (TypeError, ValueError):
+        raise EdgetrajError(f"{where}: {value!r} is not a valid {typ.__name__}") from None
+
+
+def apply_dict(cfg: Config, d: dict, source: str) -> None:
+    for sec_name, values in d.items():
+        sec = _section(cfg, sec_name, source)
+        if not isinstance(values, dict):
+            raise EdgetrajError(f"{source}: [{sec_name}] must be a table")
+        known = {f.name for f in dataclasses.fields(sec)}
+        for key, value in values.items():
+            if key not in known:
+                raise EdgetrajError(f"{source}: unknown field {sec_name}.{key}")
+            setattr(sec, key, _coerce(value, getattr(sec, key), f"{source}: {sec_name}.{key}"))
+
+
+def apply_overrides(cfg: Config, overrides: list[str]) -> None:
+    """`section.field=value` strings, as given with --set."""
+    for item in overrides:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise EdgetrajError(f"--set {item!r}: expected section.field=value")
+        key, value = item.split("=", 1)
+        sec_name, fld = key.strip().split(".", 1)
+        apply_dict(cfg, {sec_name: {fld: value.strip()}}, "--set")
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    cfg = Config()
+    if path is not None:
+        path = Path(path)
+        try:
+            d = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise EdgetrajError(f"{path}: no such config file") from None
+        except tomllib.TOMLDecodeError as e:
+            raise EdgetrajError(f"{path}: not valid TOML ({e})") from None
+        apply_dict(cfg, d, str(path))
+    apply_overrides(cfg, overrides or [])
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: Config) -> None:
+    d, m, t = cfg.data, cfg.model, cfg.train
+    checks = [
+        (d.n_past >= 1, "data.n_past must be >= 1"),
+        (d.horizon >= 1, "data.horizon must be >= 1"),
+        (d.dt > 0, "data.dt must be > 0"),
+        (d.image_width % 16 == 0 and d.image_height % 16 == 0,
+         "data.image_width and image_height must be multiples of 16"),
+        (len(d.split) == 3 and abs(sum(d.split) - 1) < 1e-6 and min(d.split) > 0,
+         "data.split must be three positive fractions summing to 1"),
+        (d.split_blocks >= 1, "data.split_blocks must be >= 1"),
+        (len(m.conv_channels) == len(m.conv_strides), "model.conv_channels and conv_strides differ in length"),
+        (1 <= m.lstm_layers <= 8, "model.lstm_layers must be 1..8"),
+        (0 <= m.lstm_dropout < 1 and 0 <= m.fc_dropout < 1, "dropouts must be in [0, 1)"),
+        (t.optimizer in ("adam", "nadam"), "train.optimizer must be adam or nadam"),
+        (t.batch_size >= 1 and t.epochs >= 1, "train.batch_size and train.epochs must be >= 1"),
+    ]
+    for ok, msg in checks:
+        if not ok:
+            raise EdgetrajError(f"config: {msg}")
+
+
+def save_config(cfg: Config, path: Path) -> None:
+    from edgetraj.atomic import write_json
+
+    write_json(path, cfg.to_dict())
+
+
+def config_from_json(path: Path) -> Config:
+    try:
+        d = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise EdgetrajError(f"{path}: missing (not a run folder?)") from None
+    except json.JSONDecodeError as e:
+        raise EdgetrajError(f"{path}: corrupt JSON ({e.msg} at line {e.lineno})") from None
+    cfg = Config.from_dict(d, str(path))
+    validate(cfg)
+    return cfg

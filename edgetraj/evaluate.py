@@ -1,0 +1,54 @@
+"""`edgetraj evaluate`: the paper's metrics and ours on the test split, beside the baselines."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from edgetraj import metrics
+from edgetraj.baselines import BASELINES
+from edgetraj.dataset import load_dataset
+
+
+def baseline_predictions(w) -> dict[str, np.ndarray]:
+    return {name: fn(w.past.astype(np.float64), w.t_past, w.offsets)
+            for name, fn in BASELINES.items()}
+
+
+def evaluate_predictions(pred: np.ndarray, w) -> dict:
+    """Metrics of `pred` on windows `w`, with the baselines on the same windows."""
+    out = metrics.summary(pred, w.target)
+    out["baselines"] = {name: metrics.summary(p, w.target)
+                        for name, p in baseline_predictions(w).items()}
+    return out
+
+
+def evaluate_run(run: str | Path, data_paths, split: str = "test", plot: Path | None = None,
+                 progress: bool = False) -> dict:
+    from edgetraj.train import load_run, predict
+
+    model, cfg, _ = load_run(run)
+    ds = load_dataset(data_paths, cfg.data, progress=progress)
+    w = ds.split(split)
+    pred = predict(model, ds, w)
+    out = {"run": str(run), "split": split} | evaluate_predictions(pred, w)
+    if plot is not None and len(w):
+        from edgetraj.viz import paths_figure
+
+        paths_figure(ds, w, pred, plot, baselines=baseline_predictions(w))
+        out["plot"] = str(plot)
+    return out
+
+
+def format_evaluation(r: dict) -> str:
+    rows = [("model", r)] + list(r.get("baselines", {}).items())
+    head = f"{'':22s} {'ARMSE m':>9s} {'AMAPE %':>9s} {'AED m':>8s} {'ADE m':>8s} {'FDE m':>8s}"
+    lines = [f"{r.get('split', 'test')} split: {r['windows']} windows", head]
+    for name, m in rows:
+        if m["windows"] == 0:
+            lines.append(f"{name:22s} (no windows)")
+            continue
+        lines.append(f"{name:22s} {m['armse']:9.3f} {m['amape']:9.1f} {m['aed']:8.3f} "
+                     f"{m['ade_m']:8.3f} {m['fde_m']:8.3f}")
+    return "\n".join(lines)

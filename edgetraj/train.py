@@ -1,0 +1,239 @@
+"""Training: MSE on normalised targets, Adam or NAdam, early stopping on validation.
+
+A run folder holds everything needed to use or resume the run, none of it pickle:
+    config.json        the resolved config
+    run.json           edgetraj version, data sources and hashes, split sizes, best epoch
+    model.safetensors  best weights (incl. the target normalisation buffers)
+    metrics.csv        one row per epoch
+    last.safetensors, optimizer.safetensors, state.json   to resume (--resume)
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from edgetraj import __version__
+from edgetraj.atomic import atomic_path, write_json, write_text
+from edgetraj.config import Config, config_from_json, save_config
+from edgetraj.dataset import Dataset, load_dataset
+from edgetraj.errors import EdgetrajError
+from edgetraj.model import TrajectoryNet, build_model, count_parameters
+from edgetraj.windows import Windows
+
+METRICS_FIELDS = ("epoch", "train_loss", "val_loss", "val_ade_m", "lr", "seconds")
+
+
+def set_determinism(seed: int, threads: int) -> None:
+    torch.manual_seed(seed)
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+
+
+def batch_tensors(ds: Dataset, w: Windows, idx: np.ndarray, shift_px: int = 0,
+                  rng: np.random.Generator | None = None):
+    frames = ds.frames[w.frame_idx[idx]]  # (B, n, H, W, 3)
+    if shift_px and rng is not None:
+        # one random translation per window (all its frames alike: motion stays consistent)
+        out = np.empty_like(frames)
+        for b in range(len(idx)):
+            dy, dx = rng.integers(-shift_px, shift_px + 1, size=2)
+            out[b] = np.roll(frames[b], (dy, dx), axis=(1, 2))
+        frames = out
+    return (torch.from_numpy(frames), torch.from_numpy(w.odometry[idx]),
+            torch.from_numpy(w.target[idx].reshape(len(idx), -1)))
+
+
+@torch.no_grad()
+def predict(model: TrajectoryNet, ds: Dataset, w: Windows, batch_size: int = 100) -> np.ndarray:
+    """(N, H, 2) predicted positions in metres."""
+    model.eval()
+    out = []
+    for start in range(0, len(w), batch_size):
+        idx = np.arange(start, min(start + batch_size, len(w)))
+        frames, odo, _ = batch_tensors(ds, w, idx)
+        out.append(model(frames, odo).numpy())
+    if not out:
+        return np.zeros((0, model.horizon, 2), np.float32)
+    return np.concatenate(out).reshape(len(w), -1, 2)
+
+
+def _save_state_dict(sd: dict, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        save_file({k: v.contiguous() for k, v in sd.items()}, str(tmp))
+
+
+def _optimizer_to_tensors(opt: torch.optim.Optimizer) -> tuple[dict, dict]:
+    sd = opt.state_dict()
+    tensors, scalars = {}, {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            if torch.is_tensor(v):
+                tensors[f"{pid}.{k}"] = v
+            else:
+                scalars[f"{pid}.{k}"] = v
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def _optimizer_from_tensors(opt, tensors: dict, meta: dict) -> None:
+    state: dict = {}
+    for key, v in tensors.items():
+        pid, k = key.split(".", 1)
+        state.setdefault(int(pid), {})[k] = v
+    for key, v in meta["scalars"].items():
+        pid, k = key.split(".", 1)
+        state.setdefault(int(pid), {})[k] = v
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+def make_optimizer(model, cfg: Config):
+    cls = {"adam": torch.optim.Adam, "nadam": torch.optim.NAdam}[cfg.train.optimizer]
+    return cls(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+
+
+def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
+          progress: bool = True, log=print) -> dict:
+    """Train a model on the recordings' train split; returns the run summary (run.json)."""
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not resume:
+        raise EdgetrajError(f"{out}: run folder is not empty (pass --resume to continue it, "
+                            "or choose another --out)")
+    if resume:
+        if not (out / "state.json").is_file():
+            raise EdgetrajError(f"{out}: nothing to resume (no state.json)")
+        saved = config_from_json(out / "config.json")
+        if saved.to_dict() != cfg.to_dict():
+            cfg = saved  # a resumed run continues with the config it started with
+            log(f"resuming with the run's own config ({out / 'config.json'})")
+    set_determinism(cfg.train.seed, cfg.train.threads)
+    ds = load_dataset(data_paths, cfg.data, progress=progress)
+    tr, va = ds.split("train"), ds.split("val")
+    if len(tr) < 2 or len(va) < 1:
+        raise EdgetrajError(f"too few windows to train: {len(tr)} train, {len(va)} val "
+                            "(record more frames or lower data.n_past/horizon)")
+    model = build_model(cfg)
+    flat = tr.target.reshape(len(tr), -1)
+    model.target_mean.copy_(torch.from_numpy(flat.mean(0)))
+    model.target_std.copy_(torch.from_numpy(np.maximum(flat.std(0), 1e-2)))
+    opt = make_optimizer(model, cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.json")
+
+    start_epoch, best_val, best_epoch, stale, rows = 1, float("inf"), 0, 0, []
+    if resume:
+        st = json.loads((out / "state.json").read_text())
+        model.load_state_dict(load_file(str(out / "last.safetensors")))
+        _optimizer_from_tensors(opt, load_file(str(out / "optimizer.safetensors")), st["optimizer"])
+        start_epoch, best_val, best_epoch, stale = (st["epoch"] + 1, st["best_val"],
+                                                    st["best_epoch"], st["stale"])
+        rows = list(csv.DictReader(io.StringIO((out / "metrics.csv").read_text())))
+        log(f"resuming at epoch {start_epoch}")
+
+    run = {
+        "edgetraj_version": __version__, "torch_version": torch.__version__,
+        "sources": ds.sources,
+        "windows": {"train": len(tr), "val": len(va), "test": len(ds.split("test"))},
+        "parameters": count_parameters(model),
+    }
+    rng = np.random.default_rng(cfg.train.seed)
+    for _ in range(start_epoch - 1):  # keep the shuffle stream identical across a resume
+        rng.permutation(len(tr))
+    loss_fn = torch.nn.MSELoss()
+    epochs = range(start_epoch, cfg.train.epochs + 1)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(epochs, desc="train", unit="epoch")
+        epochs = bar
+    for epoch in epochs:
+        t0 = time.perf_counter()
+        model.train()
+        order = rng.permutation(len(tr))
+        total, count = 0.0, 0
+        for s in range(0, len(order), cfg.train.batch_size):
+            idx = order[s:s + cfg.train.batch_size]
+            if len(idx) < 2:
+                continue  # BatchNorm needs more than one sample
+            frames, odo, target = batch_tensors(ds, tr, idx, cfg.train.augment_shift_px, rng)
+            target_n = (target - model.target_mean) / model.target_std
+            loss = loss_fn(model.forward_normalised(frames, odo), target_n)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(idx)
+            count += len(idx)
+        train_loss = total / max(count, 1)
+        val_pred = predict(model, ds, va)
+        std = model.target_std.numpy().reshape(-1, 2)
+        val_loss = float(np.mean(((val_pred - va.target) / std) ** 2))
+        val_ade = float(np.mean(np.linalg.norm(val_pred - va.target, axis=-1)))
+        row = {"epoch": epoch, "train_loss": f"{train_loss:.6f}", "val_loss": f"{val_loss:.6f}",
+               "val_ade_m": f"{val_ade:.4f}", "lr": cfg.train.lr,
+               "seconds": f"{time.perf_counter() - t0:.2f}"}
+        rows.append(row)
+        if val_loss < best_val - 1e-6:
+            best_val, best_epoch, stale = val_loss, epoch, 0
+            _save_state_dict(model.state_dict(), out / "model.safetensors")
+        else:
+            stale += 1
+        _write_metrics(out / "metrics.csv", rows)
+        _save_state_dict(model.state_dict(), out / "last.safetensors")
+        tensors, meta = _optimizer_to_tensors(opt)
+        _save_state_dict(tensors, out / "optimizer.safetensors")
+        write_json(out / "state.json", {"epoch": epoch, "best_val": best_val,
+                                        "best_epoch": best_epoch, "stale": stale,
+                                        "optimizer": meta})
+        if bar is not None:
+            bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_loss:.3f}", ade=f"{val_ade:.2f}m")
+        else:
+            log(f"epoch {epoch}: train {train_loss:.4f}  val {val_loss:.4f}  val ADE {val_ade:.3f} m")
+        if stale >= cfg.train.patience:
+            log(f"early stop at epoch {epoch}: no val improvement for {stale} epochs")
+            break
+    run |= {"best_epoch": best_epoch, "best_val_loss": best_val,
+            "epochs_run": int(rows[-1]["epoch"]) if rows else 0}
+    write_json(out / "run.json", run)
+    return run
+
+
+def _write_metrics(path: Path, rows: list[dict]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=METRICS_FIELDS)
+    w.writeheader()
+    w.writerows(rows)
+    write_text(path, buf.getvalue())
+
+
+def load_run(run: str | Path) -> tuple[TrajectoryNet, Config, dict]:
+    """A trained run folder -> (model in eval mode, config, run.json)."""
+    run = Path(run)
+    if not run.is_dir():
+        raise EdgetrajError(f"{run}: no such run folder")
+    cfg = config_from_json(run / "config.json")
+    weights = run / "model.safetensors"
+    if not weights.is_file():
+        raise EdgetrajError(f"{weights}: missing (the run has not finished an epoch)")
+    try:
+        sd = load_file(str(weights))
+    except Exception as e:  # safetensors raises its own error types for corrupt files
+        raise EdgetrajError(f"{weights}: corrupt checkpoint ({str(e).splitlines()[0]})") from None
+    model = build_model(cfg)
+    try:
+        model.load_state_dict(sd)
+    except RuntimeError as e:
+        first = [ln.strip() for ln in str(e).splitlines() if ln.strip()][1:2] or [str(e)]
+        raise EdgetrajError(f"{weights}: does not match {run / 'config.json'} ({first[0][:200]})"
+                            ) from None
+    model.eval()
+    meta = {}
+    if (run / "run.json").is_file():
+        meta = json.loads((run / "run.json").read_text())
+    return model, cfg, meta
