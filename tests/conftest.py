@@ -90,4 +90,29 @@ def reference_table() -> Path:
     return REFERENCE_TABLE
 
 
-__all__ = ["write_synthetic_recording", "REFERENCE_TABLE", "math"]
+__all__ = ["write_synthetic_recording", "REFERENCE_TABLE", "TINY_OVERRIDES", "tiny_config", "math"]
+
+
+# A tiny but complete configuration: every stage runs for real, in seconds.
+TINY_OVERRIDES = [
+    "data.n_past=3", "data.horizon=3", "data.image_width=64", "data.image_height=48",
+    "model.stem_channels=16", "model.conv_channels=32,32,64", "model.squeeze_channels=8",
+    "model.enc_fc1=64", "model.enc_fc2=32", "model.lstm_hidden=32", "model.head_fc1=32",
+    "model.head_fc2=32", "train.epochs=3", "train.batch_size=16", "train.patience=10",
+]
+
+
+def tiny_config(*extra: str):
+    from edgetraj.config import load_config
+
+    return load_config(None, TINY_OVERRIDES + list(extra))
+
+
+@pytest.fixture(scope="session")
+def trained_run(synthetic_recording, tmp_path_factory) -> Path:
+    """A run folder trained for 3 epochs with the tiny config (read-only: copy to change)."""
+    from edgetraj.train import train
+
+    out = tmp_path_factory.mktemp("run") / "run"
+    train([synthetic_recording], out, tiny_config(), progress=False, log=lambda m: None)
+    return out
