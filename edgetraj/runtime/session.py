@@ -1,0 +1,80 @@
+"""The one place where ONNX Runtime session options are chosen.
+
+Export (parity and the optimized-graph check), `edgetraj bench` and the Predictor all build
+their sessions here, so what is measured is what is deployed. The settings follow the export
+issue's measurements on a 2-core Xeon:
+- intra-op threads = `threads` (2 threads were 1.4-1.8x faster than 1), inter-op 1,
+  sequential execution: the models are one chain of ops, parallel execution only adds
+  scheduling;
+- graph optimisation level ALL: BASIC does not fuse Q/DQ pairs into int8 kernels and
+  EXTENDED keeps convs NCHW;
+- thread spinning is a parameter: on is best for a single session, but when two sessions run
+  back to back (streaming: encoder then temporal head) the spinning pool of the first starves
+  the second (p90 4.7 ms vs 1.0 ms), so the streaming path passes `spinning=False`.
+"""
+
+from __future__ import annotations
+
+import os
+
+from edgetraj.errors import EdgetrajError
+
+OPTIMIZATION_LEVELS = ("disable", "basic", "extended", "layout", "all")
+
+
+def session_options(threads: int = 2, spinning: bool = True, optimization: str = "all",
+                    optimized_model_path: str | os.PathLike | None = None):
+    """The `onnxruntime.SessionOptions` that `make_session` uses (exposed for reporting)."""
+    import onnxruntime as ort
+
+    if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
+        raise EdgetrajError(f"threads: must be a whole number >= 1, got {threads!r}")
+    levels = {
+        "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+        "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+        "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+        "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+    }
+    if hasattr(ort.GraphOptimizationLevel, "ORT_ENABLE_LAYOUT"):
+        levels["layout"] = ort.GraphOptimizationLevel.ORT_ENABLE_LAYOUT
+    if optimization not in levels:
+        raise EdgetrajError(
+            f"optimization: unknown level {optimization!r} (one of {', '.join(levels)})")
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = levels[optimization]
+    so.log_severity_level = 3  # warnings about unused initializers etc. are noise for users
+    flag = "1" if spinning else "0"
+    so.add_session_config_entry("session.intra_op.allow_spinning", flag)
+    so.add_session_config_entry("session.inter_op.allow_spinning", flag)
+    if optimized_model_path is not None:
+        so.optimized_model_filepath = str(optimized_model_path)
+    return so
+
+
+def make_session(path: str | os.PathLike, threads: int = 2, spinning: bool = True,
+                 optimization: str = "all", optimized_model_path: str | os.PathLike | None = None):
+    """An `onnxruntime.InferenceSession` on the CPU EP with edgetraj's settings.
+
+    A missing or unreadable model is a user mistake: one-line EdgetrajError naming the file.
+    """
+    import onnxruntime as ort
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise EdgetrajError(f"{path}: model file not found")
+    so = session_options(threads, spinning, optimization, optimized_model_path)
+    try:
+        return ort.InferenceSession(path, sess_options=so, providers=["CPUExecutionProvider"])
+    except Exception as e:  # ORT raises its own Fail/InvalidGraph/... types
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise EdgetrajError(f"{path}: cannot load ONNX model: {first[:300]}") from e
+
+
+def describe_options(threads: int = 2, spinning: bool = True, optimization: str = "all") -> dict:
+    """The settings as plain values, for benchmark and export reports."""
+    return {"intra_op_threads": threads, "inter_op_threads": 1, "execution_mode": "sequential",
+            "graph_optimization": optimization, "allow_spinning": bool(spinning),
+            "providers": ["CPUExecutionProvider"]}
