@@ -42,6 +42,9 @@ def constant_velocity(past, t_past, offsets) -> np.ndarray:
 
 def constant_turn_rate(past, t_past, offsets) -> np.ndarray:
     speed, w, heading = _last_step(past, t_past)
+    # the last chord points along the heading half-way through the last step; at the last
+    # frame the car has turned a further yaw_rate * dt / 2
+    heading = heading + w * 0.5 * np.maximum(t_past[:, -1] - t_past[:, -2], 0.0)
     tt = offsets[None, :]
     w = w[:, None]
     v = speed[:, None]

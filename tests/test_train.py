@@ -1,0 +1,160 @@
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import TINY_OVERRIDES, tiny_config, write_synthetic_recording
+
+from edgetraj.cli import cli
+from edgetraj.errors import EdgetrajError
+from edgetraj.train import load_run, train
+
+
+def _metrics(run):
+    return list(csv.DictReader((run / "metrics.csv").open()))
+
+
+def test_run_folder_has_everything_and_no_pickle(trained_run):
+    for name in ("config.json", "run.json", "model.safetensors", "metrics.csv", "state.json",
+                 "last.safetensors", "optimizer.safetensors"):
+        assert (trained_run / name).is_file(), name
+    assert not list(trained_run.glob("*.pt")) and not list(trained_run.glob("*.pkl"))
+    assert (trained_run / "model.safetensors").read_bytes()[8:9] == b"{"  # safetensors header
+    run = json.loads((trained_run / "run.json").read_text())
+    assert run["windows"]["train"] > run["windows"]["val"] > 0
+    assert len(_metrics(trained_run)) == 3
+
+
+def test_training_lowers_the_validation_loss(tmp_path):
+    rec = tmp_path / "rec"
+    write_synthetic_recording(rec, n_frames=160, seed=1)
+    run = tmp_path / "run"
+    train([rec], run, tiny_config("train.epochs=8", "train.lr=0.003"), progress=False,
+          log=lambda m: None)
+    rows = _metrics(run)
+    val = [float(r["val_loss"]) for r in rows]
+    assert min(val[1:]) < val[0]
+
+
+def test_same_seed_same_metrics(synthetic_recording, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for out in (a, b):
+        train([synthetic_recording], out, tiny_config("train.epochs=2"), progress=False,
+              log=lambda m: None)
+    va = [float(r["val_loss"]) for r in _metrics(a)]
+    vb = [float(r["val_loss"]) for r in _metrics(b)]
+    np.testing.assert_allclose(va, vb, rtol=1e-4)
+
+
+def test_resume_continues_where_it_stopped(synthetic_recording, tmp_path):
+    full, part = tmp_path / "full", tmp_path / "part"
+    train([synthetic_recording], full, tiny_config("train.epochs=3"), progress=False,
+          log=lambda m: None)
+    train([synthetic_recording], part, tiny_config("train.epochs=2"), progress=False,
+          log=lambda m: None)
+    # continue the 2-epoch run up to 3 epochs with the same stream of batches
+    cfg = json.loads((part / "config.json").read_text())
+    cfg["train"]["epochs"] = 3
+    (part / "config.json").write_text(json.dumps(cfg))
+    train([synthetic_recording], part, tiny_config("train.epochs=3"), resume=True,
+          progress=False, log=lambda m: None)
+    vf = [float(r["val_loss"]) for r in _metrics(full)]
+    vp = [float(r["val_loss"]) for r in _metrics(part)]
+    assert len(vp) == 3
+    np.testing.assert_allclose(vp, vf, rtol=1e-3)
+
+
+def test_refuses_to_overwrite_a_run(trained_run, synthetic_recording):
+    with pytest.raises(EdgetrajError, match="not empty"):
+        train([synthetic_recording], trained_run, tiny_config(), progress=False)
+
+
+def test_incompatible_run_folder_is_one_line(trained_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["model"]["lstm_hidden"] = 48
+    (run / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(EdgetrajError, match="does not match"):
+        load_run(run)
+    cfg["model"]["bogus"] = 1
+    (run / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(EdgetrajError, match="unknown field model.bogus"):
+        load_run(run)
+    (run / "model.safetensors").write_bytes(b"\x00garbage")
+    del cfg["model"]["bogus"]
+    cfg["model"]["lstm_hidden"] = 32
+    (run / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(EdgetrajError, match="corrupt checkpoint"):
+        load_run(run)
+
+
+def test_cli_train_evaluate_end_to_end(synthetic_recording, tmp_path):
+    runner = CliRunner()
+    run = tmp_path / "run"
+    sets = [a for o in TINY_OVERRIDES + ["train.epochs=2"] for a in ("--set", o)]
+    r = runner.invoke(cli, ["train", "--data", str(synthetic_recording), "--out", str(run),
+                            "--quiet", *sets])
+    assert r.exit_code == 0, r.output
+    plot = tmp_path / "paths.png"
+    r = runner.invoke(cli, ["evaluate", "--run", str(run), "--data", str(synthetic_recording),
+                            "--json", "--plot", str(plot)])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.output)
+    for key in ("armse", "amape", "aed", "ade_m", "fde_m", "windows", "baselines"):
+        assert key in out
+    assert set(out["baselines"]) == {"constant_velocity", "constant_turn_rate"}
+    assert out["windows"] > 0 and out["ade_m"] > 0
+    import cv2
+
+    assert cv2.imread(str(plot)) is not None
+
+
+@pytest.mark.parametrize("damage", ["missing", "corrupt"])
+def test_bad_image_names_file_and_row(recording_copy, tmp_path, damage):
+    img = recording_copy / "7.png"
+    if damage == "missing":
+        img.unlink()
+    else:
+        img.write_bytes(b"not a png")
+    r = CliRunner().invoke(cli, ["train", "--data", str(recording_copy), "--out",
+                                 str(tmp_path / "run"), "--quiet"])
+    assert r.exit_code == 2
+    assert "7.png" in r.output and "row 7" in r.output
+    assert "Traceback" not in r.output
+    assert not (tmp_path / "run").exists() or not (tmp_path / "run" / "model.safetensors").exists()
+
+
+def test_bad_config_and_paths_exit_2(tmp_path, synthetic_recording):
+    runner = CliRunner()
+    r = runner.invoke(cli, ["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "r")])
+    assert r.exit_code == 2 and "no such file or folder" in r.output
+    r = runner.invoke(cli, ["train", "--data", str(synthetic_recording), "--out",
+                            str(tmp_path / "r"), "--set", "model.lstm_layers=many"])
+    assert r.exit_code == 2 and "model.lstm_layers" in r.output
+    bad = tmp_path / "c.toml"
+    bad.write_text("[model]\nwidth = 3\n")
+    r = runner.invoke(cli, ["train", "--data", str(synthetic_recording), "--out",
+                            str(tmp_path / "r"), "--config", str(bad)])
+    assert r.exit_code == 2 and "unknown field model.width" in r.output
+    r = runner.invoke(cli, ["evaluate", "--run", str(tmp_path / "none"), "--data",
+                            str(synthetic_recording)])
+    assert r.exit_code == 2 and "no such run folder" in r.output
+
+
+def test_inspect_cli(reference_table, synthetic_recording, tmp_path):
+    runner = CliRunner()
+    r = runner.invoke(cli, ["inspect", str(reference_table), "--json"])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.output)
+    assert rep["frames"] == 60 and rep["images_present"] == 0 and rep["usable"]
+    assert any("outlier" in p for p in rep["problems"])
+    r = runner.invoke(cli, ["inspect", str(synthetic_recording)])
+    assert r.exit_code == 0 and "80 present" in r.output
+    bad = tmp_path / "bad.tsv"
+    lines = reference_table.read_text().splitlines()
+    bad.write_text("\n".join([lines[0], lines[2], lines[1]] + lines[3:]) + "\n")
+    r = runner.invoke(cli, ["inspect", str(bad)])
+    assert r.exit_code == 2 and "time not increasing" in r.output
