@@ -1,0 +1,90 @@
+"""Safety metrics: errors per scenario tag, and whether a prediction sees a stop coming.
+
+The paper's question is whether the predictor slows and stops for a pedestrian on a zebra.
+For windows in which the ego comes to a stop within the horizon:
+- stop position: the first true future position after which the ego moves slower than
+  STOP_SPEED_MS (it stands there, or creeps);
+- stop-position error: distance between the prediction's last position and the stop
+  position (where the model thinks the car ends up vs where it stands);
+- missed stop: the prediction travels more than MISSED_STOP_M (2 m) further along its own
+  path than the ego travels to its stop. A constant-velocity extrapolation misses every stop.
+A window counts as stopping when the ego was moving at the last past frame (faster than
+MOVING_SPEED_MS over the last past step) and the truth comes to a stop within the horizon.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from edgetraj import metrics
+from edgetraj.recording import TAGS
+
+STOP_SPEED_MS = 0.3
+MOVING_SPEED_MS = 1.0
+MISSED_STOP_M = 2.0
+
+
+def _path_lengths(xy: np.ndarray) -> np.ndarray:
+    """(N, H, 2) positions (origin = ego) -> (N, H) cumulative path length in metres."""
+    full = np.concatenate([np.zeros((len(xy), 1, 2)), xy], axis=1)
+    return np.cumsum(np.linalg.norm(np.diff(full, axis=1), axis=-1), axis=1)
+
+
+def stopping_windows(w) -> tuple[np.ndarray, np.ndarray]:
+    """Boolean mask of windows where the ego comes to a stop, and the stop offset index."""
+    full = np.concatenate([np.zeros((len(w), 1, 2)), w.target.astype(np.float64)], axis=1)
+    dt = np.diff(np.concatenate([[0.0], w.offsets]))
+    speed = np.linalg.norm(np.diff(full, axis=1), axis=-1) / dt  # (N, H)
+    last_step = w.past[:, -1] - w.past[:, -2] if w.past.shape[1] > 1 else np.zeros((len(w), 2))
+    last_dt = np.maximum(-w.t_past[:, -2], 1e-3) if w.past.shape[1] > 1 else np.ones(len(w))
+    moving = np.linalg.norm(last_step, axis=-1) / last_dt > MOVING_SPEED_MS
+    slow = speed < STOP_SPEED_MS
+    stops = moving & slow.any(axis=1)
+    # speed[k] is the speed into offset k; the ego stands from the position before it
+    first_slow = np.argmax(slow, axis=1)
+    stop_idx = np.maximum(first_slow - 1, 0)
+    return stops, stop_idx
+
+
+def stop_metrics(pred: np.ndarray, w) -> dict:
+    mask, k = stopping_windows(w)
+    n = int(mask.sum())
+    if n == 0:
+        return {"stopping_windows": 0, "stop_position_error_m": None, "missed_stop_rate": None,
+                "ade_m": None, "fde_m": None}
+    idx = np.flatnonzero(mask)
+    true = w.target[idx].astype(np.float64)
+    p = pred[idx].astype(np.float64)
+    stop_pos = true[np.arange(n), k[idx]]
+    d_true = _path_lengths(true)[np.arange(n), k[idx]]
+    d_pred = _path_lengths(p)[:, -1]
+    return {
+        "stopping_windows": n,
+        "stop_position_error_m": float(np.mean(np.linalg.norm(p[:, -1] - stop_pos, axis=-1))),
+        "missed_stop_rate": float(np.mean(d_pred - d_true > MISSED_STOP_M)),
+        "ade_m": metrics.ade(p, true),
+        "fde_m": metrics.fde(p, true),
+    }
+
+
+def per_tag(pred: np.ndarray, w) -> dict:
+    """ADE/FDE per scenario tag (tags at the last past frame), plus stop metrics per tag."""
+    out = {}
+    for tag in TAGS:
+        mask = np.array([tag in t for t in w.tags], dtype=bool)
+        if not mask.any():
+            out[tag] = {"windows": 0}
+            continue
+        sub = w.select(mask)
+        out[tag] = metrics.summary(pred[mask], sub.target) | {"stops": stop_metrics(pred[mask], sub)}
+    return out
+
+
+def safety_report(pred: np.ndarray, w, baselines: dict[str, np.ndarray] | None = None) -> dict:
+    rep = {"overall": metrics.summary(pred, w.target), "stops": stop_metrics(pred, w),
+           "per_tag": per_tag(pred, w)}
+    if baselines:
+        rep["baselines"] = {name: {"overall": metrics.summary(b, w.target),
+                                   "stops": stop_metrics(b, w), "per_tag": per_tag(b, w)}
+                            for name, b in baselines.items()}
+    return rep

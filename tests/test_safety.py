@@ -1,0 +1,46 @@
+import numpy as np
+
+from edgetraj.baselines import constant_velocity
+from edgetraj.safety import per_tag, stop_metrics, stopping_windows
+from edgetraj.windows import Windows
+
+
+def _windows(targets, past, tags):
+    n, h = targets.shape[:2]
+    m = past.shape[1]
+    t_past = np.tile(np.arange(-(m - 1), 1) * 0.5, (n, 1))
+    return Windows(np.zeros((n, m), int), targets.astype(np.float32), past.astype(np.float32),
+                   np.zeros((n, m, 2), np.float32), t_past, np.zeros(n), np.zeros(n), tags,
+                   0.5 * np.arange(1, h + 1))
+
+
+def test_stop_is_found_and_cv_misses_it():
+    past = np.array([[[-4.0, 0], [-2.0, 0], [0.0, 0]]] * 2)  # 4 m/s
+    braking = np.array([[1.5, 0], [2.5, 0], [3.0, 0], [3.0, 0], [3.0, 0]])
+    cruising = np.array([[2.0, 0], [4.0, 0], [6.0, 0], [8.0, 0], [10.0, 0]])
+    w = _windows(np.stack([braking, cruising]), past,
+                 [frozenset({"stopping_for_pedestrian"}), frozenset({"cruising"})])
+    mask, k = stopping_windows(w)
+    assert mask.tolist() == [True, False]
+    assert k[0] == 2  # the ego stands from the third offset on
+    cv = constant_velocity(w.past.astype(float), w.t_past, w.offsets)
+    m = stop_metrics(cv, w)
+    assert m["stopping_windows"] == 1 and m["missed_stop_rate"] == 1.0
+    assert m["stop_position_error_m"] > 5
+    perfect = stop_metrics(w.target.astype(float), w)
+    assert perfect["missed_stop_rate"] == 0.0 and perfect["stop_position_error_m"] < 1e-6
+    # a prediction that overshoots by 1.5 m is not a miss; by 2.5 m it is
+    for over, missed in ((1.5, 0.0), (2.5, 1.0)):
+        p = w.target.astype(float).copy()
+        p[0, 2:, 0] += over
+        assert stop_metrics(p, w)["missed_stop_rate"] == missed
+    tags = per_tag(cv, w)
+    assert tags["stopping_for_pedestrian"]["windows"] == 1
+    assert tags["cruising"]["ade_m"] < 1e-6 and tags["bend"] == {"windows": 0}
+
+
+def test_standing_car_is_not_a_stopping_window():
+    past = np.zeros((1, 3, 2))
+    w = _windows(np.zeros((1, 5, 2)), past, [frozenset({"stopped"})])
+    assert not stopping_windows(w)[0].any()
+    assert stop_metrics(np.zeros((1, 5, 2)), w)["stopping_windows"] == 0
