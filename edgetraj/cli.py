@@ -57,6 +57,38 @@ def inspect(recording, as_json):
 # --- commands of later stages are added below this line, one block each ------------------
 
 
+@cli.command()
+@click.option("--level", type=click.Choice(["1", "2"]), default="1", show_default=True,
+              help="1: 1000 frames, light traffic; 2: 5000 frames, dense traffic.")
+@click.option("--out", required=True, type=click.Path(), help="Recording folder to write.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--frames", type=int, default=None, help="Frames to record (default: the level's).")
+@click.option("--frame-interval", type=float, default=0.5, show_default=True,
+              help="Seconds between recorded frames (a multiple of SUMO's 0.1 s step).")
+@click.option("--network", default="ring", show_default=True, help="Shipped road network.")
+@click.option("--osm", type=click.Path(), help="Drive on an OpenStreetMap extract instead.")
+@click.option("--sensor-noise", is_flag=True, help="Add seeded Gaussian IMU/gyro noise.")
+@click.option("--overwrite", is_flag=True, help="Replace a non-empty --out folder.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def simulate(level, out, seed, frames, frame_interval, network, osm, sensor_noise, overwrite,
+             quiet):
+    """Simulate a Level 1/2 recording with SUMO and the BEV camera renderer."""
+    from edgetraj.sim import simulate as run_simulation
+
+    with click.progressbar(length=1, label="simulate", file=None if not quiet else open("/dev/null", "w")) as bar:  # noqa: E501
+        def on_frame(done, total):
+            bar.length = total
+            bar.update(done - bar.pos)
+
+        r = run_simulation(out, level=int(level), seed=seed, frames=frames,
+                           frame_interval=frame_interval, network=network, osm=osm,
+                           overwrite=overwrite, sensor_noise=sensor_noise, on_frame=on_frame)
+    tags = ", ".join(f"{k} {v}" for k, v in r["tags"].items())
+    click.echo(f"recording {out}: {r['frames']} frames in {r['timings']['total_s']:.1f} s "
+               f"(teleports {r['traffic']['teleports']}, passes {r['traffic']['passes']}); "
+               f"tags: {tags}")
+
+
 def _config_options(f):
     f = click.option("--set", "overrides", multiple=True, metavar="SECTION.FIELD=VALUE",
                      help="Override one config field, e.g. --set model.lstm_layers=3.")(f)

@@ -1,0 +1,142 @@
+"""The scenario engine: SUMO traffic + a camera-model BEV renderer -> a recording.
+
+`simulate(out, level=1, seed=0)` writes a folder in the paper's format (annotations.tsv and
+0.png, 1.png, ...) that every later step reads like the published data. See docs/simulator.md.
+
+Data flow: network.build_network (netconvert) -> traffic.write_demand -> traffic.TrafficRun
+(libsumo in a child process, streams frames) -> bev_renderer (in threads, PNG encoded there)
+-> sensors + tags -> recording.write_recording, all inside atomic_directory.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from collections import Counter
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from edgetraj.errors import EdgetrajError
+
+EPOCH = 1_700_000_000.0  # Timestamp of simulation time 0: fixed, so the seed alone decides
+PNG_COMPRESSION = 1      # fast; the paper's frames are flat colours and compress well anyway
+
+
+def simulate(out: str | Path, level: int = 1, seed: int = 0, frames: int | None = None,
+             frame_interval: float = 0.5, network: str = "ring", osm: str | Path | None = None,
+             overwrite: bool = False, image_size: tuple[int, int] = (800, 600),
+             sensor_noise: bool = False, workers: int = 3,
+             on_frame: Callable[[int, int], None] | None = None) -> dict:
+    """Simulate one recording into `out`; returns a summary (also saved as simulation.json,
+    without the timings).
+
+    `frames` defaults to the level's (1000 / 5000). `image_size` other than 800x600 keeps the
+    camera's field of view (for quick tests). `on_frame(done, total)` reports progress.
+    """
+    import cv2
+
+    from edgetraj.atomic import atomic_directory
+    from edgetraj.recording import write_recording
+    from edgetraj.sim import bev_renderer, levels, sensors, tags, traffic
+    from edgetraj.sim import network as netmod
+
+    lvl = levels.get_level(level)
+    n_frames = lvl.frames if frames is None else int(frames)
+    if n_frames < 2:
+        raise EdgetrajError(f"--frames {frames}: need at least 2 frames")
+    steps = frame_interval / traffic.STEP_S
+    if frame_interval <= 0 or abs(steps - round(steps)) > 1e-6:
+        raise EdgetrajError(f"--frame-interval {frame_interval}: must be a positive multiple of "
+                            f"the simulation step ({traffic.STEP_S} s)")
+    steps_per_frame = int(round(steps))
+    w, h = image_size
+    if w < 16 or h < 12:
+        raise EdgetrajError(f"image size {w}x{h}: too small")
+    if osm is not None and network != "ring":
+        raise EdgetrajError("--network and --osm: give one of them, not both")
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    with atomic_directory(out, overwrite=overwrite) as tmp, \
+            tempfile.TemporaryDirectory(prefix="edgetraj-sim-") as work:
+        work = Path(work)
+        info = netmod.build_network(work, name=network, osm=osm)
+        duration = (n_frames - 1) * frame_interval
+        routes = traffic.write_demand(info, lvl, seed, duration, work)
+        cfg = traffic.TrafficConfig(
+            net_file=str(info.net_file), routes_file=str(routes), seed=seed, frames=n_frames,
+            steps_per_frame=steps_per_frame, warmup_s=lvl.warmup_s, osm=osm is not None)
+        if cfg.osm:
+            import sumolib
+
+            cfg.ego_targets = traffic.ego_targets(sumolib.net.readNet(str(info.net_file)))
+        run = traffic.TrafficRun(cfg)
+        # the static map is drawn while the child process starts SUMO
+        t0 = time.perf_counter()
+        static = bev_renderer.StaticMap(info.net_file)
+        renderer = bev_renderer.Renderer(static, (w, h))
+        timings["static_map_s"] = time.perf_counter() - t0
+
+        def draw(i: int, frame) -> None:
+            img = renderer.render(frame)
+            ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
+            if not ok:
+                raise RuntimeError(f"PNG encoding failed for frame {i}")
+            (tmp / f"{i}.png").write_bytes(buf.tobytes())
+
+        recorded = []
+        pending = []
+        with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+            for i, frame in enumerate(run):
+                recorded.append(frame)
+                pending.append(pool.submit(draw, i, frame))
+                if len(pending) > 4 * max(1, workers):
+                    pending.pop(0).result()
+                if on_frame is not None:
+                    on_frame(i + 1, n_frames)
+            for f in pending:
+                f.result()
+        timings["simulate_and_render_s"] = time.perf_counter() - t0
+        if len(recorded) != n_frames:
+            raise EdgetrajError(f"simulation: {len(recorded)} frames recorded, {n_frames} asked")
+        step_idx = np.array([f.step for f in recorded])
+        cols = sensors.sensor_columns(run.trace, step_idx, traffic.STEP_S,
+                                      noise_seed=seed + 104729 if sensor_noise else None)
+        frame_tags = [tags.frame_tags(f, cols["speed_vehicle"][i] / 3.6, cols["_a_long"][i],
+                                      cols["_yaw_rate"][i]) for i, f in enumerate(recorded)]
+        ego = np.array([f.ego for f in recorded])
+        sim_t = np.array([f.time_s for f in recorded])
+        heading = ego[:, 2]
+        yaw_deg = -np.degrees(heading)
+        yaw_deg = (yaw_deg + 180.0) % 360.0 - 180.0
+        columns = {
+            "Frame": np.round(sim_t / traffic.STEP_S).astype(np.int64),
+            "Timestamp": np.round(EPOCH + sim_t, 3),
+            # CARLA is left-handed: y to the right. SUMO is right-handed (y north).
+            "x_vehicle_coordinates": ego[:, 0],
+            "y_vehicle_coordinates": -ego[:, 1],
+            "z_vehicle_coordinates": np.zeros(n_frames),
+            **{k: v for k, v in cols.items() if not k.startswith("_")},
+            "ImageName": [f"{i}.png" for i in range(n_frames)],
+            "yaw_deg": yaw_deg,
+            "tags": [sorted(t) for t in frame_tags],
+        }
+        write_recording(tmp, columns)
+        tag_counts = Counter(t for ft in frame_tags for t in ft)
+        summary = {
+            "level": level, "seed": seed, "frames": n_frames, "frame_interval_s": frame_interval,
+            "network": info.name, "osm": str(osm) if osm is not None else None,
+            "image_size": [w, h], "sensor_noise": bool(sensor_noise),
+            "traffic": {k: v for k, v in run.summary.items() if k != "pass_events"},
+            "tags": {t: tag_counts.get(t, 0) for t in sorted(tag_counts)},
+        }
+        (tmp / "simulation.json").write_text(json.dumps(summary, indent=2) + "\n")
+    timings["total_s"] = time.perf_counter() - t_start
+    return summary | {"out": str(out), "timings": timings,
+                      "pass_events": run.summary.get("pass_events", [])}
+
+
+__all__ = ["simulate", "EPOCH"]
