@@ -131,5 +131,42 @@ def evaluate(run, data, split, plot, as_json):
     click.echo(json.dumps(r, indent=2) if as_json else format_evaluation(r))
 
 
+@cli.command()
+@click.option("--data", "data", multiple=True, required=True, type=click.Path(),
+              help="One recording per level (Level 1, Level 2, ...); repeat.")
+@click.option("--lstm-layers", default="1,2,3,4", show_default=True,
+              help="Comma-separated LSTM depths to compare.")
+@click.option("--seeds", default=3, show_default=True, type=click.IntRange(1, 20))
+@click.option("--out", default="ablation", show_default=True, type=click.Path())
+@_config_options
+@click.option("--quick", is_flag=True, help="CI-sized: depths 1,2, one seed, two epochs.")
+@click.option("--no-int8", is_flag=True, help="Skip the INT8 export and evaluation.")
+def ablate(data, lstm_layers, seeds, out, config_path, overrides, quick, no_int8):
+    """The paper's Table 3: LSTM depth x level, several seeds, FP32 and INT8."""
+    from pathlib import Path
+
+    from edgetraj.ablate import QUICK, run_ablation
+
+    try:
+        depths = tuple(int(d) for d in lstm_layers.split(",") if d.strip())
+    except ValueError:
+        raise EdgetrajError(f"--lstm-layers {lstm_layers!r}: expected e.g. 1,2,3,4") from None
+    overrides = list(overrides)
+    if config_path:
+        raise EdgetrajError("--config is not supported by ablate yet; use --set")
+    if quick:
+        depths, seeds = QUICK["lstm_layers"], QUICK["seeds"]
+        overrides = QUICK["overrides"] + overrides
+    levels = {}
+    for d in data:
+        name = Path(d).name if Path(d).is_dir() else Path(d).parent.name
+        levels[name if name not in levels else f"{name}-{len(levels)}"] = [d]
+    r = run_ablation(levels, out, depths, seeds, overrides, int8=not no_int8)
+    from edgetraj.ablate import format_markdown
+
+    click.echo(format_markdown(r))
+    click.echo(f"wrote {Path(out) / 'ablation.md'}, ablation.json, ablation.png")
+
+
 def main() -> None:
     cli(prog_name="edgetraj")

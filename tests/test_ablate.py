@@ -1,0 +1,31 @@
+import json
+
+from click.testing import CliRunner
+from conftest import TINY_OVERRIDES
+
+from edgetraj.cli import cli
+
+
+def test_ablation_table_and_json(synthetic_recording, tmp_path):
+    sets = [a for o in TINY_OVERRIDES + ["train.epochs=1"] for a in ("--set", o)]
+    out = tmp_path / "abl"
+    r = CliRunner().invoke(cli, ["ablate", "--data", str(synthetic_recording), "--lstm-layers",
+                                 "1,2", "--seeds", "2", "--out", str(out), "--no-int8", *sets])
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "ablation.json").read_text())
+    lv = res["levels"]["synthetic"]
+    assert set(lv["variants"]) == {"1", "2"}
+    v = lv["variants"]["2"]
+    assert v["seeds"] == 2 and v["ade_m"] > 0 and v["ade_m_std"] is not None
+    assert lv["variants"]["1"]["parameters"] < v["parameters"]  # one LSTM layer fewer
+    assert set(lv["baselines"]) == {"constant_velocity", "constant_turn_rate"}
+    md = (out / "ablation.md").read_text()
+    assert "CNN-LSTM, 2 LSTM layers" in md and "constant_velocity" in md
+    assert (out / "ablation.png").read_bytes()[:4] == b"\x89PNG"
+    # the four runs exist, each a complete run folder
+    assert len(list((out / "runs").glob("*/model.safetensors"))) == 4
+
+
+def test_bad_depth_list():
+    r = CliRunner().invoke(cli, ["ablate", "--data", "x", "--lstm-layers", "one"])
+    assert r.exit_code == 2 and "--lstm-layers" in r.output
