@@ -1,0 +1,153 @@
+"""Load an untrusted ONNX file for counting: bounded, validated, weights left on disk.
+
+The model file is data from anyone, so before anything is parsed:
+- its size is checked against a bound (`max_bytes`) before it is read;
+- obvious non-ONNX files (pickles, zip archives, NumPy files, text) are refused by their
+  first bytes with one line saying what they look like;
+- after parsing, the structure is checked (opset, graph, every node input defined before use,
+  every graph output produced), which catches truncated files that still parse;
+- external-data locations must stay inside the model's folder (the path-traversal class of
+  CVE-2024-27318): absolute paths, `..` and symlinks that leave the folder are refused, and
+  each referenced byte range must exist in its file.
+
+Counting needs only the shapes of the weights, never their values, so external data is not
+read, except for small tensors (shape constants) that shape inference needs.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import onnx
+from onnx import TensorProto
+
+from edgetraj.errors import EdgetrajError
+
+DEFAULT_MAX_BYTES = 2 * 1024**3  # protobuf cannot hold more than 2 GiB in one message anyway
+SMALL_EXTERNAL_BYTES = 64 * 1024  # external tensors up to this size are read (shape constants)
+
+
+def _sniff(path: Path, head: bytes) -> str | None:
+    """What a non-ONNX file looks like, from its first bytes (None: could be ONNX)."""
+    if not head:
+        return "an empty file"
+    if head[:1] == b"\x80" and len(head) > 1 and head[1] in (2, 3, 4, 5):
+        return "a Python pickle (refused: unpickling runs code)"
+    if head.startswith(b"PK\x03\x04"):
+        return "a zip archive (a torch checkpoint?)"
+    if head.startswith(b"\x93NUMPY"):
+        return "a NumPy .npy file"
+    if len(head) >= 9 and head[8:9] == b"{" and int.from_bytes(head[:8], "little") < 10**8:
+        return "a safetensors file"
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    if text and all(c.isprintable() or c in "\r\n\t" for c in text):
+        return "a text file"
+    return None
+
+
+def load_model(path: str | os.PathLike, max_bytes: int = DEFAULT_MAX_BYTES) -> onnx.ModelProto:
+    """Parse and validate `path`; the returned model has no external data loaded (except
+    small tensors), only `external_bytes` checked."""
+    path = Path(path)
+    if not path.exists():
+        raise EdgetrajError(f"{path}: no such file")
+    if not path.is_file():
+        raise EdgetrajError(f"{path}: not a file")
+    size = path.stat().st_size
+    if size > max_bytes:
+        raise EdgetrajError(f"{path}: {size} bytes is more than the {max_bytes}-byte bound "
+                            "(--max-bytes)")
+    with open(path, "rb") as f:
+        data = f.read(max_bytes + 1)
+    if len(data) > max_bytes:  # grew while we looked
+        raise EdgetrajError(f"{path}: more than the {max_bytes}-byte bound (--max-bytes)")
+    looks = _sniff(path, data[:64])
+    if looks and looks != "a text file":
+        raise EdgetrajError(f"{path}: not an ONNX model: looks like {looks}")
+    try:
+        model = onnx.ModelProto.FromString(data)
+    except Exception:  # protobuf's DecodeError and friends
+        what = f" (looks like {looks})" if looks else " (truncated or corrupt)"
+        raise EdgetrajError(f"{path}: not an ONNX model{what}") from None
+    if not model.HasField("graph") or model.ir_version < 3 or not model.opset_import \
+            or not model.graph.node:
+        what = f" (looks like {looks})" if looks else ""
+        raise EdgetrajError(f"{path}: not an ONNX model{what}: no graph, opset or ir_version")
+    _check_structure(path, model.graph)
+    _check_external_data(path, model)
+    return model
+
+
+def _check_structure(path: Path, graph: onnx.GraphProto) -> None:
+    defined = {i.name for i in graph.input} | {t.name for t in graph.initializer}
+    defined |= {t.name for t in graph.sparse_initializer}
+    for node in graph.node:
+        for name in node.input:
+            if name and name not in defined:
+                raise EdgetrajError(
+                    f"{path}: node {node.name or node.op_type!r} ({node.op_type}): input "
+                    f"{name!r} is used before it is defined (truncated, corrupt, or not in "
+                    "topological order)")
+        defined.update(o for o in node.output if o)
+    for out in graph.output:
+        if out.name not in defined:
+            raise EdgetrajError(f"{path}: graph output {out.name!r} is never produced "
+                                "(truncated or corrupt)")
+
+
+def _all_tensors(model: onnx.ModelProto):
+    """Every TensorProto that can carry external data: initializers and Constant values,
+    in subgraphs too."""
+    def graph_tensors(g):
+        yield from g.initializer
+        for node in g.node:
+            for a in node.attribute:
+                if a.type == onnx.AttributeProto.TENSOR:
+                    yield a.t
+                elif a.type == onnx.AttributeProto.GRAPH:
+                    yield from graph_tensors(a.g)
+                elif a.type == onnx.AttributeProto.GRAPHS:
+                    for sub in a.graphs:
+                        yield from graph_tensors(sub)
+    yield from graph_tensors(model.graph)
+
+
+def _check_external_data(path: Path, model: onnx.ModelProto) -> None:
+    base = path.parent.resolve()
+    for t in _all_tensors(model):
+        if t.data_location != TensorProto.EXTERNAL:
+            continue
+        info = {e.key: e.value for e in t.external_data}
+        where = f"{path}: tensor {t.name!r}: external data"
+        loc = info.get("location", "")
+        if not loc:
+            raise EdgetrajError(f"{where} has no location")
+        if os.path.isabs(loc) or loc.startswith(("/", "\\")) or ":" in loc:
+            raise EdgetrajError(f"{where} location {loc!r} is absolute (refused)")
+        target = (base / loc).resolve()
+        if target != base and base not in target.parents:
+            raise EdgetrajError(f"{where} location {loc!r} points outside the model's folder "
+                                "(refused: path traversal)")
+        if not target.is_file():
+            raise EdgetrajError(f"{where} file {loc!r} is missing")
+        try:
+            offset = int(info.get("offset", 0))
+            length = int(info["length"]) if "length" in info else None
+        except ValueError:
+            raise EdgetrajError(f"{where}: offset/length are not integers") from None
+        file_size = target.stat().st_size
+        if length is None:
+            length = file_size - offset
+        if offset < 0 or length < 0 or offset + length > file_size:
+            raise EdgetrajError(f"{where} range {offset}+{length} is beyond the end of "
+                                f"{loc!r} ({file_size} bytes; truncated?)")
+        if length <= SMALL_EXTERNAL_BYTES:
+            with open(target, "rb") as f:
+                f.seek(offset)
+                t.raw_data = f.read(length)
+            del t.external_data[:]
+            t.data_location = TensorProto.DEFAULT
