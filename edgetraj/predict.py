@@ -1,0 +1,191 @@
+"""`edgetraj predict`: run the deployed predictor over a recording, as the car would.
+
+Every frame of the recording is pushed in time order through `Predictor.push` (the streaming
+loop a car runs); from the n-th frame on each push yields the future positions. Where the
+recording goes on long enough, the true future positions are computed with the same
+definitions training used (`edgetraj.windows`: time-interpolated track, ego frame of the
+last past frame), so predictions and truth compare like for like.
+
+Output folder (written whole or not at all, see `edgetraj.atomic.atomic_directory`):
+    predictions.json   settings, summary metrics, and per frame: pred / truth (metres)
+    predictions.csv    one row per frame and offset: frame, row, t_s, offset_s, x, y,
+                       x_true, y_true (empty where the recording ends before that future)
+    frames/frame_NNNNNN.png   every `every`-th predicted frame drawn (edgetraj.overlay)
+    predictions.mp4    with video=True: every predicted frame, real time by default
+
+The error figures cover every frame of the recording, training frames included if this is
+a training recording; `edgetraj evaluate` is the place for the test-split figures.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from edgetraj.errors import EdgetrajError
+from edgetraj.recording import Recording, load_recording
+from edgetraj.windows import interpolate_track, to_ego, yaw_rate_from_heading
+
+VIDEO_NAME = "predictions.mp4"
+
+
+def future_truth(rec: Recording, horizon: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """True future positions (N, H, 2) in the ego frame of each row, NaN where the recording
+    ends before t + H*dt; and the (N,) mask of rows that have them. Same definitions and
+    reach condition as `edgetraj.windows.make_windows`."""
+    t = rec.t - rec.t[0]
+    xy, heading = rec.map_xy, rec.heading
+    offsets = dt * np.arange(1, horizon + 1)
+    has = t + offsets[-1] <= t[-1] + 1e-9
+    future = interpolate_track(t, xy, t[:, None] + offsets[None, :])
+    truth = to_ego(future, xy[:, None, :], heading[:, None])
+    truth[~has] = np.nan
+    return truth, has
+
+
+def recording_odometry(rec: Recording) -> np.ndarray:
+    """(N, 2) float32 [speed m/s, yaw rate rad/s] per row, as make_windows computes them."""
+    t = rec.t - rec.t[0]
+    return np.stack([rec.speed_kmh / 3.6, yaw_rate_from_heading(t, rec.heading)],
+                    axis=-1).astype(np.float32)
+
+
+def _avg_speed_kmh(xy: np.ndarray, horizon_s: float) -> float:
+    steps = np.diff(np.vstack([[0.0, 0.0], xy]), axis=0)
+    return float(np.hypot(steps[:, 0], steps[:, 1]).sum() / horizon_s * 3.6)
+
+
+def _describe(model) -> str:
+    if isinstance(model, (str, os.PathLike)):
+        return str(model)
+    return " + ".join(str(p) for p in model)
+
+
+def predict_recording(model, data, out, video: bool = False, every: int = 10,
+                      threads: int = 2, fps: float | None = None, overwrite: bool = False,
+                      progress: Callable[[int], None] | None = None) -> dict:
+    """Predict every frame of recording `data` with `model` (a window model path or an
+    (encoder, temporal) pair) into folder `out`; returns the summary (also in the JSON)."""
+    import cv2
+
+    from edgetraj.atomic import atomic_directory, write_json, write_text
+    from edgetraj.metrics import summary
+    from edgetraj.overlay import compose
+    from edgetraj.runtime.predictor import Predictor
+
+    if every < 0:
+        raise EdgetrajError(f"--every: must be >= 0 (0: no PNGs), got {every}")
+    if fps is not None and not fps > 0:
+        raise EdgetrajError(f"--fps: must be > 0, got {fps}")
+    rec = load_recording(data)
+    missing = rec.missing_images()
+    if missing:
+        raise EdgetrajError(f"{rec.image_path(missing[0])} (row {missing[0]}): image not found"
+                            + (f" ({len(missing)} of {len(rec)} images missing)"
+                               if len(missing) > 1 else ""))
+    p = Predictor(model, threads=threads)
+    if len(rec) < p.n_past:
+        raise EdgetrajError(f"{rec.table_path}: {len(rec)} frames, the model needs "
+                            f"{p.n_past} past frames")
+    truth, has_truth = future_truth(rec, p.horizon, p.dt)
+    odometry = recording_odometry(rec)
+    t0 = float(rec.t[0])
+    if fps is None:  # real time: one video frame per recorded frame at its median spacing
+        fps = 1.0 / float(np.median(np.diff(rec.t))) if len(rec) > 1 else 1.0
+    label = f"{Path(_describe(model)).name if p.kind == 'window' else 'streaming pair'} " \
+            f"({p.precision}, {p.kind})"
+
+    rows: list[dict] = []
+    with atomic_directory(out, overwrite=overwrite) as tmp:
+        writer = None
+        if video:
+            # The container is chosen from the file name, so write under the final name in
+            # the temporary folder (the whole folder is renamed into place at the end).
+            writer_path = tmp / VIDEO_NAME
+        for i in range(len(rec)):
+            img = cv2.imread(str(rec.image_path(i)), cv2.IMREAD_COLOR)
+            if img is None:
+                raise EdgetrajError(f"{rec.image_path(i)} (row {i}): cannot decode image")
+            try:
+                pred = p.push(img, float(rec.t[i]), odometry[i])
+            except EdgetrajError as e:  # name the image and row, not the push count
+                raise EdgetrajError(f"{rec.image_path(i)} (row {i}): {e}") from None
+            if progress is not None:
+                progress(1)
+            if pred is None:
+                continue
+            pred = pred.astype(np.float64)
+            tr = truth[i] if has_truth[i] else None
+            err = None if tr is None else np.hypot(*(pred - tr).T)
+            row = {"frame": int(rec.frame[i]), "row": i, "t_s": round(float(rec.t[i]) - t0, 6),
+                   "image": rec.image_names[i], "speed_kmh": float(rec.speed_kmh[i]),
+                   "pred": pred.round(4).tolist(),
+                   "truth": None if tr is None else tr.round(4).tolist(),
+                   "ade_m": None if err is None else round(float(err.mean()), 4),
+                   "fde_m": None if err is None else round(float(err[-1]), 4)}
+            rows.append(row)
+            k = len(rows) - 1
+            want_png = every > 0 and k % every == 0
+            if not (want_png or video):
+                continue
+            lines = (f"frame {row['frame']}  (row {i}, t +{row['t_s']:.2f} s)   "
+                     f"speed {row['speed_kmh']:.1f} km/h   "
+                     f"next {p.offsets_s[-1]:g} s: predicted avg "
+                     f"{_avg_speed_kmh(pred, p.offsets_s[-1]):.1f} km/h"
+                     + ("" if tr is None else f", true {_avg_speed_kmh(tr, p.offsets_s[-1]):.1f}"),
+                     (f"ADE {row['ade_m']:.2f} m   FDE {row['fde_m']:.2f} m   " if tr is not None
+                      else "no ground truth: the recording ends before this future   ")
+                     + label)
+            pic = compose(img, pred, tr, p.offsets_s, lines)
+            if want_png:
+                ok, buf = cv2.imencode(".png", pic)
+                (tmp / "frames").mkdir(exist_ok=True)
+                (tmp / "frames" / f"frame_{row['frame']:06d}.png").write_bytes(buf.tobytes())
+            if video:
+                if writer is None:
+                    writer = cv2.VideoWriter(str(writer_path), cv2.VideoWriter_fourcc(*"mp4v"),
+                                             float(fps), (pic.shape[1], pic.shape[0]))
+                    if not writer.isOpened():
+                        raise EdgetrajError(f"{out}: this OpenCV build cannot write MP4 (mp4v)")
+                writer.write(pic)
+        if writer is not None:
+            writer.release()
+
+        known = [r for r in rows if r["truth"] is not None]
+        metrics = summary(np.array([r["pred"] for r in known]).reshape(-1, p.horizon, 2),
+                          np.array([r["truth"] for r in known]).reshape(-1, p.horizon, 2))
+        result = {
+            "model": _describe(model), "kind": p.kind, "precision": p.precision,
+            "recording": str(rec.table_path), "frames": len(rec), "predicted": len(rows),
+            "with_truth": len(known), "n_past": p.n_past, "horizon": p.horizon, "dt": p.dt,
+            "offsets_s": p.offsets_s.tolist(),
+            "units": "metres; ego frame at the frame predicted from: x forward, y left",
+            "metrics": metrics, "out": str(out),
+            "pngs": sum(1 for k in range(len(rows)) if every > 0 and k % every == 0),
+            "video": VIDEO_NAME if video and rows else None, "video_fps": fps if video else None,
+        }
+        write_json(tmp / "predictions.json", result | {"per_frame": rows})
+        lines = ["frame,row,t_s,offset_s,x,y,x_true,y_true"]
+        for r in rows:
+            for k, off in enumerate(p.offsets_s):
+                x, y = r["pred"][k]
+                xt, yt = r["truth"][k] if r["truth"] is not None else ("", "")
+                lines.append(f"{r['frame']},{r['row']},{r['t_s']},{off:g},{x},{y},{xt},{yt}")
+        write_text(tmp / "predictions.csv", "\n".join(lines) + "\n")
+    return result
+
+
+def format_result(r: dict) -> str:
+    m = r["metrics"]
+    err = (f"ADE {m['ade_m']:.3f} m, FDE {m['fde_m']:.3f} m over {r['with_truth']} frames with "
+           "ground truth" if m["windows"] else "no frame has ground truth")
+    parts = [f"{r['predicted']} of {r['frames']} frames predicted ({r['kind']}, "
+             f"{r['precision']}); {err}", f"wrote {r['out']}: predictions.json, predictions.csv"]
+    if r["pngs"]:
+        parts.append(f"{r['pngs']} PNGs in frames/")
+    if r["video"]:
+        parts.append(f"{r['video']} ({r['video_fps']:.3g} fps)")
+    return "\n".join([parts[0], ", ".join(parts[1:])])

@@ -1,0 +1,242 @@
+"""The deployed predictor: raw BEV camera frames in, the ego's future positions out (metres).
+
+    p = Predictor("export/model.int8.onnx")                   # the window model, or
+    p = Predictor(("export/encoder.int8.onnx", "export/temporal.int8.onnx"))  # streaming pair
+    traj = p.predict_window([bgr_0, ..., bgr_n-1])             # (H, 2): x forward, y left
+    for bgr, t in camera:                                      # the car's loop
+        traj = p.push(bgr, t)                                  # None until n frames are in
+
+Everything the predictor needs comes from the model files' edgetraj metadata (input size,
+n_past, horizon, offsets, odometry), so a model and its preprocessing cannot drift apart.
+Frames are preprocessed by `edgetraj.frames.preprocess_frame`, the same function training
+used. With the streaming pair each frame goes through the encoder once and its feature is
+cached; the temporal head runs on the last n features (the window model instead reruns the
+whole window on every push).
+
+Mistakes fail loudly: a frame of the wrong size or channel count, a timestamp not after the
+previous one, a model without edgetraj metadata, an encoder and a head that do not belong
+together, missing odometry for a model that uses it.
+
+No torch here, ever: this is what the torch-free runtime image runs.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+from edgetraj.camera import IMAGE_HEIGHT, IMAGE_WIDTH
+from edgetraj.errors import EdgetrajError
+from edgetraj.frames import preprocess_frame
+from edgetraj.onnx_metadata import read_metadata
+
+P = "edgetraj."
+# Keys an encoder and its temporal head (or a window model's view of the data) must share.
+_SHARED = ("n_past", "horizon", "dt", "image_width", "image_height", "odometry",
+           "feature_size", "precision")
+
+
+def _check_kind(meta: dict, path: Path, want: str) -> None:
+    kind = meta.get(P + "kind")
+    if kind != want:
+        raise EdgetrajError(f"{path}: edgetraj.kind is {kind!r}, expected {want!r}"
+                            + (" (pass the encoder and temporal files as a pair)"
+                               if kind in ("encoder", "temporal") and want == "window" else ""))
+    for key in ("n_past", "horizon", "dt", "image_width", "image_height", "offsets_s"):
+        if P + key not in meta:
+            raise EdgetrajError(f"{path}: metadata lacks {P}{key} (re-export the model)")
+
+
+class Predictor:
+    """Loads an exported window model, or an (encoder, temporal) pair, and predicts.
+
+    `source_size` is the camera's (width, height): frames of any other size are refused
+    (None accepts any 4:3 frame, resized like training's frame cache does).
+    `threads` / `spinning` go to `edgetraj.runtime.session.make_session`; spinning defaults
+    to on for one session and off for the pair (two sessions back to back).
+    """
+
+    def __init__(self, model, threads: int = 2, spinning: bool | None = None,
+                 source_size: tuple[int, int] | None = (IMAGE_WIDTH, IMAGE_HEIGHT)):
+        from edgetraj.runtime.session import make_session
+
+        if isinstance(model, (str, os.PathLike)):
+            paths = (Path(model),)
+        else:
+            paths = tuple(Path(p) for p in model)
+            if len(paths) not in (1, 2):
+                raise EdgetrajError(f"model: expected a window model or an (encoder, temporal) "
+                                    f"pair, got {len(paths)} paths")
+        self.paths = paths
+        metas = [read_metadata(p) for p in paths]
+        if len(paths) == 1:
+            _check_kind(metas[0], paths[0], "window")
+            self.kind = "window"
+        else:
+            _check_kind(metas[0], paths[0], "encoder")
+            _check_kind(metas[1], paths[1], "temporal")
+            for key in _SHARED:
+                a, b = metas[0].get(P + key), metas[1].get(P + key)
+                if a != b:
+                    raise EdgetrajError(f"{paths[1]}: {P}{key} is {b!r} but the encoder "
+                                        f"{paths[0]} has {a!r}: not an encoder/temporal pair")
+            if metas[0].get(P + "config") != metas[1].get(P + "config"):
+                raise EdgetrajError(f"{paths[1]}: exported from another run than the encoder "
+                                    f"{paths[0]} (edgetraj.config differs)")
+            self.kind = "streaming"
+        m = metas[-1]
+        self.metadata = metas[0] if len(metas) == 1 else {"encoder": metas[0], "temporal": metas[1]}
+        self.n_past = int(m[P + "n_past"])
+        self.horizon = int(m[P + "horizon"])
+        self.dt = float(m[P + "dt"])
+        self.offsets_s = np.asarray(m[P + "offsets_s"], dtype=np.float64)
+        self.width = int(m[P + "image_width"])
+        self.height = int(m[P + "image_height"])
+        self.uses_odometry = bool(m.get(P + "odometry", False))
+        self.precision = m.get(P + "precision")
+        self.source_size = None if source_size is None else tuple(int(v) for v in source_size)
+        if len(self.offsets_s) != self.horizon:
+            raise EdgetrajError(f"{paths[-1]}: {P}offsets_s has {len(self.offsets_s)} entries, "
+                                f"horizon is {self.horizon}")
+        if spinning is None:
+            spinning = self.kind == "window"
+        self.sessions = [make_session(p, threads=threads, spinning=spinning) for p in paths]
+        self._check_io()
+        self.reset()
+
+    # -- model I/O ---------------------------------------------------------------------------
+
+    def _check_io(self) -> None:
+        """The graphs' inputs must be what the metadata says (names of the contract)."""
+        want = [("frames",)] if self.kind == "window" else [("frame",), ("features",)]
+        for sess, names, path in zip(self.sessions, want, self.paths, strict=True):
+            got = {i.name for i in sess.get_inputs()}
+            expect = set(names) | ({"odometry"} if self.uses_odometry and
+                                   "frame" not in names else set())
+            if got != expect:
+                raise EdgetrajError(f"{path}: graph inputs {sorted(got)} do not match the "
+                                    f"metadata (expected {sorted(expect)})")
+        out = self.sessions[-1].get_outputs()[0]
+        if out.name != "trajectory":
+            raise EdgetrajError(f"{self.paths[-1]}: first output is {out.name!r}, "
+                                "expected 'trajectory'")
+
+    def _run_trajectory(self, sess, name: str, x: np.ndarray, odometry) -> np.ndarray:
+        feeds = {name: x}
+        if self.uses_odometry:
+            feeds["odometry"] = odometry
+        y = sess.run(["trajectory"], feeds)[0]
+        return np.asarray(y, dtype=np.float32).reshape(len(x), self.horizon, 2)
+
+    def _encode(self, images: np.ndarray) -> np.ndarray:
+        enc = self.sessions[0]
+        if isinstance(enc.get_inputs()[0].shape[0], int) and len(images) > 1:  # fixed batch
+            return np.concatenate([self._encode(im[None]) for im in images])
+        return np.asarray(enc.run(["feature"], {"frame": images})[0], np.float32)
+
+    # -- input checks ------------------------------------------------------------------------
+
+    def preprocess(self, frame_bgr: np.ndarray, where: str = "frame") -> np.ndarray:
+        """A raw camera frame (BGR uint8, source_size) -> the model's RGB input (h, w, 3)."""
+        if not isinstance(frame_bgr, np.ndarray):
+            raise EdgetrajError(f"{where}: expected a numpy image array, got "
+                                f"{type(frame_bgr).__name__}")
+        if frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3:
+            raise EdgetrajError(f"{where}: expected a BGR image (height, width, 3), got shape "
+                                f"{frame_bgr.shape}")
+        if self.source_size is not None and frame_bgr.shape[:2] != self.source_size[::-1]:
+            w, h = self.source_size
+            raise EdgetrajError(f"{where}: frame is {frame_bgr.shape[1]}x{frame_bgr.shape[0]}, "
+                                f"the camera's frames are {w}x{h}")
+        return preprocess_frame(frame_bgr, self.width, self.height, where)
+
+    def _odometry(self, odometry, n: int, where: str) -> np.ndarray | None:
+        if not self.uses_odometry:
+            return None  # a model without odometry input ignores it
+        if odometry is None:
+            raise EdgetrajError(f"{where}: this model uses odometry: pass [speed m/s, yaw rate "
+                                "rad/s] per frame")
+        odo = np.asarray(odometry, dtype=np.float32)
+        if odo.shape != (n, 2) or not np.all(np.isfinite(odo)):
+            raise EdgetrajError(f"{where}: odometry must be {n}x2 finite [speed m/s, yaw rate "
+                                f"rad/s], got shape {odo.shape}")
+        return odo
+
+    @staticmethod
+    def _check_times(times, where: str) -> None:
+        t = np.asarray(times, dtype=np.float64)
+        bad = np.flatnonzero(~(np.diff(t) > 0))
+        if len(bad):
+            i = int(bad[0]) + 1
+            raise EdgetrajError(f"{where} {i}: timestamp {float(t[i])!r} is not after the previous "
+                                f"frame's {float(t[i - 1])!r} (frames out of order)")
+
+    # -- prediction --------------------------------------------------------------------------
+
+    def predict_window(self, frames_bgr, odometry=None, timestamps=None) -> np.ndarray:
+        """n_past raw frames, oldest first -> (H, 2) future positions in metres, in the ego
+        frame of the last frame, at `offsets_s` after it. Stateless (the stream is untouched)."""
+        frames_bgr = list(frames_bgr)
+        if len(frames_bgr) != self.n_past:
+            raise EdgetrajError(f"frames: this model takes {self.n_past} past frames, got "
+                                f"{len(frames_bgr)}")
+        if timestamps is not None:
+            if len(timestamps) != self.n_past:
+                raise EdgetrajError(f"timestamps: expected {self.n_past}, got {len(timestamps)}")
+            self._check_times(timestamps, "frame")
+        images = np.stack([self.preprocess(f, f"frame {i}") for i, f in enumerate(frames_bgr)])
+        odo = self._odometry(odometry, self.n_past, "odometry")
+        odo = None if odo is None else odo[None]
+        if self.kind == "window":
+            return self._run_trajectory(self.sessions[0], "frames", images[None], odo)[0]
+        feats = self._encode(images)  # the encoder's batch axis takes the n frames at once
+        return self._run_trajectory(self.sessions[1], "features", feats[None], odo)[0]
+
+    def reset(self) -> None:
+        """Forget the stream (a new drive, or a gap the model must not bridge)."""
+        self._cache: deque = deque(maxlen=self.n_past)  # model inputs or encoder features
+        self._odo: deque = deque(maxlen=self.n_past)
+        self._last_t: float | None = None
+        self._timed: bool | None = None
+        self._pushed = 0
+
+    def push(self, frame_bgr: np.ndarray, timestamp: float | None = None,
+             odometry=None) -> np.ndarray | None:
+        """Add the newest camera frame; returns the (H, 2) trajectory once n_past frames are
+        in, else None. With timestamps (seconds), each must be after the previous one; give
+        them on every push or on none."""
+        where = f"push {self._pushed}"
+        if self._timed is not None and self._timed != (timestamp is not None):
+            raise EdgetrajError(f"{where}: timestamps were given on "
+                                f"{'earlier' if self._timed else 'no earlier'} pushes; give "
+                                "them on every push or on none")
+        if timestamp is not None:
+            t = float(timestamp)
+            if not np.isfinite(t):
+                raise EdgetrajError(f"{where}: timestamp {timestamp!r} is not finite")
+            if self._last_t is not None and not t > self._last_t:
+                raise EdgetrajError(f"{where}: timestamp {t!r} is not after the previous frame's "
+                                    f"{self._last_t!r} (frame out of order; reset() for a new "
+                                    "stream)")
+        image = self.preprocess(frame_bgr, where)
+        odo = self._odometry(None if odometry is None else [odometry], 1, where)
+        # Everything is checked: only now does the stream change.
+        self._timed = timestamp is not None
+        if timestamp is not None:
+            self._last_t = float(timestamp)
+        self._pushed += 1
+        if self.kind == "window":
+            self._cache.append(image)
+        else:
+            self._cache.append(self._encode(image[None])[0])
+        if odo is not None:
+            self._odo.append(odo[0])
+        if len(self._cache) < self.n_past:
+            return None
+        x = np.stack(self._cache)[None]
+        odo_w = np.stack(self._odo)[None] if self.uses_odometry else None
+        name = "frames" if self.kind == "window" else "features"
+        return self._run_trajectory(self.sessions[-1], name, x, odo_w)[0]
