@@ -8,9 +8,13 @@ issue's measurements on a 2-core Xeon:
   scheduling;
 - graph optimisation level ALL: BASIC does not fuse Q/DQ pairs into int8 kernels and
   EXTENDED keeps convs NCHW;
-- thread spinning is a parameter: on is best for a single session, but when two sessions run
-  back to back (streaming: encoder then temporal head) the spinning pool of the first starves
-  the second (p90 4.7 ms vs 1.0 ms), so the streaming path passes `spinning=False`.
+- thread spinning is a parameter. Spinning workers pick up the next op at once (a lone window
+  session: ~1.8 ms vs ~3.2 ms without, quiet machine), but a pool that keeps spinning after
+  `run()` returns steals the cores from the next session (two sessions back to back, as in
+  streaming: p90 4.7 ms vs 1.0 ms in the export issue). So with spinning on we also set
+  `session.force_spinning_stop`: the pool spins during a run and stops the moment it returns
+  (idle between frames on a device, and no starving of the next session). `spinning=False`
+  remains for a loaded machine, where spinning threads fight other processes for the cores.
 """
 
 from __future__ import annotations
@@ -49,6 +53,8 @@ def session_options(threads: int = 2, spinning: bool = True, optimization: str =
     flag = "1" if spinning else "0"
     so.add_session_config_entry("session.intra_op.allow_spinning", flag)
     so.add_session_config_entry("session.inter_op.allow_spinning", flag)
+    if spinning:
+        so.add_session_config_entry("session.force_spinning_stop", "1")
     if optimized_model_path is not None:
         so.optimized_model_filepath = str(optimized_model_path)
     return so
@@ -77,4 +83,5 @@ def describe_options(threads: int = 2, spinning: bool = True, optimization: str 
     """The settings as plain values, for benchmark and export reports."""
     return {"intra_op_threads": threads, "inter_op_threads": 1, "execution_mode": "sequential",
             "graph_optimization": optimization, "allow_spinning": bool(spinning),
+            "force_spinning_stop": bool(spinning),
             "providers": ["CPUExecutionProvider"]}
