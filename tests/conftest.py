@@ -116,3 +116,15 @@ def trained_run(synthetic_recording, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("run") / "run"
     train([synthetic_recording], out, tiny_config(), progress=False, log=lambda m: None)
     return out
+
+
+# --- export (owned by the export engineer): the tiny run exported once per session ---------
+@pytest.fixture(scope="session")
+def exported_dir(trained_run, tmp_path_factory) -> Path:
+    """`export_run(trained_run, ...)` with INT8 and streaming models (read-only: copy it
+    before changing it). Holds model/encoder/temporal .{fp32,int8}.onnx and export.json."""
+    from edgetraj.export import export_run
+
+    out = tmp_path_factory.mktemp("export") / "export"
+    export_run(trained_run, out, int8=True, streaming=True, calib_samples=16)
+    return out

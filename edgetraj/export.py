@@ -1,0 +1,422 @@
+"""`edgetraj export`: a trained run -> ONNX models for the device, FP32 and INT8.
+
+Writes into `out/` (default `export/`, see export/README.md and docs/export.md):
+    model.fp32.onnx / model.int8.onnx        the window model: n uint8 frames -> 2H metres
+    encoder.{fp32,int8}.onnx                 streaming: one frame -> feature
+    temporal.{fp32,int8}.onnx                streaming: n cached features -> 2H metres
+    export.json                              versions, settings, parity, sizes, accuracy gate
+
+Every check runs ONNX Runtime on real frames of the run's recordings: the FP32 export against
+torch (batch 1 and 3), the streaming chain against the window model, INT8 against FP32 on the
+test split (ADE/FDE, the accuracy gate). All files are built in a temporary folder inside
+`out/` and renamed into place only when everything succeeded, so an interrupted export leaves
+the previous artefacts whole.
+
+This module is the training side and imports torch; the runtime never imports it.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from edgetraj import __version__
+from edgetraj.atomic import write_json
+from edgetraj.errors import EdgetrajError
+
+OPSET = 17
+EXPORT_BATCH = 2  # a batch-1 example can freeze the batch dimension at 1; test 1 and 3
+PARITY_TOLERANCE_M = 1e-3  # FP32 ONNX vs torch, and streaming vs window: "tiny"
+ARTEFACTS = ("model.fp32.onnx", "model.int8.onnx", "encoder.fp32.onnx", "encoder.int8.onnx",
+             "temporal.fp32.onnx", "temporal.int8.onnx")
+CALIB_SEED = 0
+
+
+# ---- torch modules that are exported ------------------------------------------------------
+
+def _wrappers(net, cfg):
+    """(window, encoder, temporal) modules with the normalisation folded into the stem.
+
+    The window model reshapes with constant n/H/W/F and -1 for the batch, so the graph has a
+    truly dynamic batch and no Shape arithmetic.
+    """
+    import torch
+    from torch import nn
+
+    net = copy.deepcopy(net).eval()
+    net.encoder.fold_normalisation_()
+    d = cfg.data
+    n, h, w, f = d.n_past, d.image_height, d.image_width, net.encoder.out_features
+
+    class Temporal(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.temporal, self.mean, self.std = net.temporal, net.target_mean, net.target_std
+
+        def forward(self, features: torch.Tensor, odometry: torch.Tensor | None = None):
+            return self.temporal(features, odometry) * self.std + self.mean
+
+    class Window(nn.Module):
+        def __init__(self, temporal: Temporal):
+            super().__init__()
+            self.encoder, self.head = net.encoder, temporal
+
+        def forward(self, frames: torch.Tensor, odometry: torch.Tensor | None = None):
+            feats = self.encoder(frames.reshape(-1, h, w, 3)).reshape(-1, n, f)
+            return self.head(feats, odometry)
+
+    temporal = Temporal().eval()
+    return Window(temporal).eval(), net.encoder, temporal
+
+
+def _torch_export(module, args: tuple, path: Path, input_names: list[str],
+                  output_name: str) -> None:
+    import torch
+
+    dynamic = {name: {0: "batch"} for name in input_names + [output_name]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # TorchScript-exporter deprecation and tracer notes
+        # dynamo=False: the TorchScript exporter turns nn.LSTM into one ONNX LSTM op per
+        # layer, which ORT runs as a fused kernel and the quantizer understands.
+        torch.onnx.export(module, args, str(path), dynamo=False, opset_version=OPSET,
+                          input_names=input_names, output_names=[output_name],
+                          dynamic_axes=dynamic, do_constant_folding=True)
+
+
+# ---- data ---------------------------------------------------------------------------------
+
+def _data_paths(run: Path, run_meta: dict, calib_data) -> list[Path]:
+    if calib_data:
+        paths = [calib_data] if isinstance(calib_data, (str, os.PathLike)) else list(calib_data)
+        return [Path(p) for p in paths]
+    tables = [s.get("table") for s in run_meta.get("sources", [])]
+    if not tables:
+        raise EdgetrajError(f"{run / 'run.json'}: no data sources recorded; pass --calib-data REC")
+    missing = [t for t in tables if not Path(t).is_file()]
+    if missing:
+        raise EdgetrajError(f"{missing[0]}: the run's recording is gone; pass --calib-data REC")
+    return [Path(t) for t in tables]
+
+
+def _check_frame_size(paths: list[Path]) -> None:
+    """Camera frames must be the 800x600 the runtime resizes from (docs/format.md)."""
+    import cv2
+
+    from edgetraj.camera import IMAGE_HEIGHT, IMAGE_WIDTH
+    from edgetraj.recording import load_recording
+
+    for p in paths:
+        rec = load_recording(p)
+        img = cv2.imread(str(rec.image_path(0)), cv2.IMREAD_COLOR)
+        if img is None:
+            raise EdgetrajError(f"{rec.image_path(0)} (row 0): cannot decode image")
+        if img.shape[:2] != (IMAGE_HEIGHT, IMAGE_WIDTH):
+            raise EdgetrajError(
+                f"{rec.image_path(0)} (row 0): frame is {img.shape[1]}x{img.shape[0]}, "
+                f"calibration needs the camera's {IMAGE_WIDTH}x{IMAGE_HEIGHT} frames")
+
+
+def _inputs(ds, w, idx, odometry: bool) -> dict[str, np.ndarray]:
+    feeds = {"frames": np.ascontiguousarray(ds.frames[w.frame_idx[idx]])}
+    if odometry:
+        feeds["odometry"] = np.ascontiguousarray(w.odometry[idx])
+    return feeds
+
+
+def _run(sess, feeds: dict[str, np.ndarray], batch: int = 64) -> np.ndarray:
+    n = len(next(iter(feeds.values())))
+    out = [sess.run(None, {k: v[s:s + batch] for k, v in feeds.items()})[0]
+           for s in range(0, n, batch)]
+    return np.concatenate(out) if out else np.zeros((0,), np.float32)
+
+
+def _chain(enc, tmp, feeds: dict[str, np.ndarray], n: int) -> np.ndarray:
+    """The streaming pair over whole windows: encoder on every frame, then the head."""
+    frames = feeds["frames"]
+    b = len(frames)
+    feats = _run(enc, {"frame": frames.reshape(b * n, *frames.shape[2:])}).reshape(b, n, -1)
+    tfeeds = {"features": feats}
+    if "odometry" in feeds:
+        tfeeds["odometry"] = feeds["odometry"]
+    return _run(tmp, tfeeds)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _versions() -> dict:
+    import onnx
+    import onnxruntime
+    import torch
+
+    return {"edgetraj": __version__, "torch": torch.__version__, "onnx": onnx.__version__,
+            "onnxruntime": onnxruntime.__version__, "numpy": np.__version__,
+            "python": sys.version.split()[0]}
+
+
+# ---- the export ---------------------------------------------------------------------------
+
+def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samples: int = 128,
+               calibration: str = "minmax", per_channel: bool = True,
+               max_ade_increase: float = 0.02, streaming: bool = True, *, lstm: str = "fp32",
+               threads: int = 2, log=None) -> dict:
+    """Export a run folder; returns the content of export.json.
+
+    The accuracy gate never raises: a failing INT8 model is written and marked
+    `"status": "failed"` in export.json (the CLI exits 1 on it; the user decides).
+    """
+    import onnx
+    import torch
+
+    from edgetraj import quantize
+    from edgetraj.dataset import load_dataset
+    from edgetraj.metrics import summary
+    from edgetraj.model import RGB_MEAN, RGB_STD
+    from edgetraj.onnx_metadata import build_metadata, set_metadata
+    from edgetraj.runtime.session import describe_options, make_session
+    from edgetraj.train import load_run
+
+    say = log or (lambda m: None)
+    t_start = time.perf_counter()
+    run, out = Path(run), Path(out)
+    if calib_samples < 1:
+        raise EdgetrajError(f"--calib-samples: must be >= 1, got {calib_samples}")
+    if calibration not in quantize.CALIBRATIONS:
+        raise EdgetrajError(f"--calibration: unknown method {calibration!r} "
+                            f"(one of {', '.join(quantize.CALIBRATIONS)})")
+    if lstm not in quantize.LSTM_CHOICES:
+        raise EdgetrajError(f"lstm: unknown choice {lstm!r} (one of "
+                            f"{', '.join(quantize.LSTM_CHOICES)})")
+    if out.exists() and not out.is_dir():
+        raise EdgetrajError(f"{out}: exists and is not a folder")
+
+    net, cfg, run_meta = load_run(run)
+    d = cfg.data
+    n, horizon, odo = d.n_past, d.horizon, cfg.model.odometry
+    paths = _data_paths(run, run_meta, calib_data)
+    _check_frame_size(paths)
+    say(f"loading frames of {len(paths)} recording(s)")
+    ds = load_dataset(paths, d)
+    train_w, test_w = ds.split("train"), ds.split("test")
+    if len(train_w) < 1:
+        raise EdgetrajError(f"{paths[0]}: no training-split windows to calibrate on")
+    if len(test_w) < 1:
+        raise EdgetrajError(f"{paths[0]}: no test-split windows for the accuracy check")
+
+    window_t, encoder_t, temporal_t = _wrappers(net, cfg)
+    feat_size = encoder_t.out_features
+    cfg_dict = cfg.to_dict()
+    warn: list[str] = []
+    files: dict[str, dict] = {}
+    report: dict = {
+        "status": "ok", "failure": None, "edgetraj_version": __version__,
+        "versions": _versions(), "opset": OPSET, "run": str(run),
+        "run_best_epoch": run_meta.get("best_epoch"), "config": cfg_dict,
+        "data": {"recordings": [str(p) for p in paths],
+                 "sha256": [s["sha256"] for s in ds.sources],
+                 "windows": {"train": len(train_w), "test": len(test_w)}},
+        "session": describe_options(threads),
+    }
+
+    out.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=".export-", suffix=".tmp", dir=out))
+    try:
+        def finish(name: str, kind: str, precision: str, model=None) -> None:
+            """Stamp metadata on a file in `work` and record its size and node counts."""
+            path = work / name
+            model = model if model is not None else onnx.load(str(path))
+            set_metadata(model, build_metadata(cfg_dict, kind, precision, feat_size,
+                                               __version__, RGB_MEAN, RGB_STD))
+            onnx.save(model, str(path))
+            onnx.checker.check_model(str(path), full_check=True)
+            files[name] = {"kind": kind, "precision": precision, "bytes": path.stat().st_size,
+                           "sha256": _sha256(path), "nodes": quantize.node_counts(model)}
+
+        # -- FP32 export, checked against torch on real frames at batch 1 and 3
+        say("exporting FP32 ONNX")
+        ex = _inputs(ds, train_w, np.arange(min(EXPORT_BATCH, len(train_w))), odo)
+        if len(ex["frames"]) < EXPORT_BATCH:  # one training window: repeat it
+            ex = {k: np.concatenate([v] * EXPORT_BATCH) for k, v in ex.items()}
+        names = ["frames"] + (["odometry"] if odo else [])
+        args = tuple(torch.from_numpy(ex[k]) for k in names)
+        _torch_export(window_t, args, work / "model.fp32.onnx", names, "trajectory")
+        finish("model.fp32.onnx", "window", "fp32")
+        if streaming:
+            _torch_export(encoder_t, (args[0][0],), work / "encoder.fp32.onnx", ["frame"],
+                          "feature")
+            finish("encoder.fp32.onnx", "encoder", "fp32")
+            with torch.no_grad():
+                feats = encoder_t(args[0].reshape(-1, *args[0].shape[2:]))
+            targs = (feats.reshape(EXPORT_BATCH, n, -1),) + args[1:]
+            tnames = ["features"] + (["odometry"] if odo else [])
+            _torch_export(temporal_t, targs, work / "temporal.fp32.onnx", tnames, "trajectory")
+            finish("temporal.fp32.onnx", "temporal", "fp32")
+
+        fp32 = make_session(work / "model.fp32.onnx", threads)
+        parity: dict = {}
+        rng = np.random.default_rng(CALIB_SEED)
+        for b in (1, 3):
+            idx = rng.choice(len(test_w), size=b, replace=len(test_w) < b)
+            feeds = _inputs(ds, test_w, idx, odo)
+            with torch.no_grad():
+                ref = net(*(torch.from_numpy(feeds[k]) for k in names)).numpy()
+            got = fp32.run(None, feeds)[0]
+            if got.shape != ref.shape:
+                raise RuntimeError(f"exported model returned {got.shape} at batch {b}, "
+                                   f"expected {ref.shape}")
+            parity[f"torch_vs_fp32_batch{b}_max_abs_m"] = float(np.max(np.abs(got - ref)))
+        test_feeds = _inputs(ds, test_w, np.arange(len(test_w)), odo)
+        pred = {"fp32": _run(fp32, test_feeds)}
+        if streaming:
+            enc = make_session(work / "encoder.fp32.onnx", threads)
+            tmp = make_session(work / "temporal.fp32.onnx", threads)
+            chain = _chain(enc, tmp, test_feeds, n)
+            parity["streaming_vs_window_fp32_max_abs_m"] = float(
+                np.max(np.abs(chain - pred["fp32"])))
+        for k, v in parity.items():
+            if v > PARITY_TOLERANCE_M:
+                warn.append(f"parity {k} = {v:.3g} m exceeds {PARITY_TOLERANCE_M:g} m")
+        report["parity"] = parity
+
+        # -- INT8: static QDQ calibrated on training-split windows
+        if int8:
+            cpu = quantize.cpu_info()
+            types = quantize.choose_types(cpu)
+            cidx = np.sort(rng.choice(len(train_w), size=min(calib_samples, len(train_w)),
+                                      replace=False))
+            cal = _inputs(ds, train_w, cidx, odo)
+            h = hashlib.sha256(cal["frames"].tobytes())
+            if odo:
+                h.update(cal["odometry"].tobytes())
+            report["cpu"] = cpu
+            report["quantization"] = {
+                "format": "QDQ static", "op_types": quantize.OP_TYPES,
+                "activation_type": types["activation_type"], "weight_type": types["weight_type"],
+                "per_channel": per_channel, "reduce_range": types["reduce_range"],
+                "why": types["why"], "calibration": calibration,
+                "calib_samples": int(len(cidx)), "calib_split": "train",
+                "calib_data_sha256": h.hexdigest(),
+                "input": "uint8 frame fed to the stem's DequantizeLinear (scale 1, zero point 0)",
+                "lstm": {"precision": "int8-dynamic" if lstm == "dynamic" else "fp32",
+                         "why": quantize.LSTM_CHOICES[lstm]},
+            }
+            qargs = dict(calibration=calibration, per_channel=per_channel,
+                         reduce_range=types["reduce_range"], lstm=lstm)
+            say(f"quantizing the window model ({len(cidx)} calibration windows, {calibration})")
+            m = quantize.quantize_model(work / "model.fp32.onnx", work / "model.int8.onnx", cal,
+                                        work / "q", **qargs)
+            finish("model.int8.onnx", "window", "int8", m)
+            if streaming:
+                say("quantizing the streaming encoder and temporal head")
+                frames1 = cal["frames"].reshape(-1, *cal["frames"].shape[2:])
+                m = quantize.quantize_model(work / "encoder.fp32.onnx", work / "encoder.int8.onnx",
+                                            {"frame": frames1}, work / "q", **qargs)
+                finish("encoder.int8.onnx", "encoder", "int8", m)
+                tfeeds = {"features": _run(enc, {"frame": frames1}).reshape(len(cidx), n, -1)}
+                if odo:
+                    tfeeds["odometry"] = cal["odometry"]
+                m = quantize.quantize_model(work / "temporal.fp32.onnx",
+                                            work / "temporal.int8.onnx", tfeeds, work / "q",
+                                            **qargs)
+                finish("temporal.int8.onnx", "temporal", "int8", m)
+
+            # what ORT actually runs
+            opt: dict = {}
+            for name in files:
+                info = quantize.check_optimized_graph(work / name, work / "q" / f"opt.{name}",
+                                                      threads)
+                warn += info.pop("warnings") if files[name]["precision"] == "int8" else []
+                opt[name] = info
+            report["optimized_graph"] = opt
+
+            # accuracy gate on the test split
+            say(f"accuracy check on {len(test_w)} test windows")
+            q8 = make_session(work / "model.int8.onnx", threads)
+            pred["int8"] = _run(q8, test_feeds)
+            if streaming:
+                pred["int8_streaming"] = _chain(make_session(work / "encoder.int8.onnx", threads),
+                                                make_session(work / "temporal.int8.onnx", threads),
+                                                test_feeds, n)
+            diff = np.abs(pred["int8"] - pred["fp32"])
+            report["parity"]["int8_vs_fp32_max_abs_m"] = float(diff.max())
+            report["parity"]["int8_vs_fp32_mean_abs_m"] = float(diff.mean())
+            acc = {k: summary(v.reshape(len(test_w), horizon, 2), test_w.target)
+                   for k, v in pred.items()}
+            a32, a8 = acc["fp32"]["ade_m"], acc["int8"]["ade_m"]
+            increase = (a8 - a32) / max(a32, 1e-9)
+            passed = bool(increase <= max_ade_increase)
+            report["accuracy"] = {
+                "split": "test", "windows": len(test_w), **acc,
+                "ade_increase_rel": increase, "max_ade_increase_rel": max_ade_increase,
+                "passed": passed,
+            }
+            if not passed:
+                report["status"] = "failed"
+                report["failure"] = (
+                    f"INT8 ADE {a8:.4f} m vs FP32 {a32:.4f} m: +{100 * increase:.2f} % exceeds "
+                    f"--max-ade-increase {100 * max_ade_increase:.2f} % (FDE "
+                    f"{acc['int8']['fde_m']:.4f} vs {acc['fp32']['fde_m']:.4f} m)")
+            fsize = files["model.fp32.onnx"]["bytes"]
+            report["size_ratio_int8_fp32"] = files["model.int8.onnx"]["bytes"] / fsize
+        else:
+            report["accuracy"] = {"split": "test", "windows": len(test_w),
+                                  "fp32": summary(pred["fp32"].reshape(len(test_w), horizon, 2),
+                                                  test_w.target)}
+        report["files"] = files
+        report["warnings"] = warn
+        report["seconds"] = round(time.perf_counter() - t_start, 2)
+        write_json(work / "export.json", report)
+        _commit(work, out, list(files))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    for w_ in warn:
+        say(f"warning: {w_}")
+    return json.loads((out / "export.json").read_text())
+
+
+def _commit(work: Path, out: Path, names: list[str]) -> None:
+    """Move the finished files into `out`, export.json last; drop stale artefacts of an
+    earlier export that this one did not produce (e.g. INT8 files after --no-int8)."""
+    for name in names:
+        os.replace(work / name, out / name)
+    for name in ARTEFACTS:
+        if name not in names and (out / name).exists():
+            (out / name).unlink()
+    os.replace(work / "export.json", out / "export.json")
+
+
+def format_report(r: dict) -> str:
+    lines = [f"export {r['status']}: {', '.join(r['files'])}"]
+    p = r.get("parity", {})
+    lines.append("parity (max abs, m): " + ", ".join(f"{k} {v:.2e}" for k, v in p.items()))
+    acc = r.get("accuracy", {})
+    for k in ("fp32", "int8", "int8_streaming"):
+        if k in acc and acc[k]["windows"]:
+            lines.append(f"  {k:15s} ADE {acc[k]['ade_m']:.4f} m  FDE {acc[k]['fde_m']:.4f} m "
+                         f"({acc[k]['windows']} test windows)")
+    if "ade_increase_rel" in acc:
+        lines.append(f"INT8 ADE change {100 * acc['ade_increase_rel']:+.2f} % "
+                     f"(limit {100 * acc['max_ade_increase_rel']:+.2f} %)")
+    if "size_ratio_int8_fp32" in r:
+        lines.append(f"size int8/fp32 {r['size_ratio_int8_fp32']:.3f}")
+    og = r.get("optimized_graph", {})
+    for name, info in og.items():
+        if name.endswith("int8.onnx"):
+            lines.append(f"  {name}: {info['int8_convs']} int8 convs, {info['float_convs']} "
+                         f"float convs, {info['dequantize_linear']} DequantizeLinear left")
+    for w in r.get("warnings", []):
+        lines.append(f"warning: {w}")
+    if r.get("failure"):
+        lines.append(f"FAILED: {r['failure']}")
+    return "\n".join(lines)

@@ -1,0 +1,218 @@
+"""edgetraj export: real torch export, real quantization, real ONNX Runtime sessions."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from edgetraj.errors import EdgetrajError
+
+MODELS = ("model", "encoder", "temporal")
+
+
+def _session(path):
+    from edgetraj.runtime.session import make_session
+
+    return make_session(path, threads=1)
+
+
+def _test_windows(run):
+    from edgetraj.dataset import load_dataset
+    from edgetraj.train import load_run
+
+    model, cfg, meta = load_run(run)
+    ds = load_dataset([meta["sources"][0]["table"]], cfg.data)
+    return model, cfg, ds, ds.split("test")
+
+
+def test_all_files_and_report(exported_dir):
+    r = json.loads((exported_dir / "export.json").read_text())
+    for m in MODELS:
+        for p in ("fp32", "int8"):
+            assert (exported_dir / f"{m}.{p}.onnx").is_file()
+            assert r["files"][f"{m}.{p}.onnx"]["bytes"] == (exported_dir / f"{m}.{p}.onnx").stat().st_size
+    assert r["status"] == "ok" and r["accuracy"]["passed"]
+    assert r["opset"] >= 13 and r["versions"]["onnxruntime"]
+    assert r["quantization"]["activation_type"] == "uint8"
+    assert r["quantization"]["weight_type"] == "int8"
+    assert set(r["cpu"]["flags"]) <= set(open("/proc/cpuinfo").read().split())
+    assert r["quantization"]["lstm"]["precision"] in ("fp32", "int8-dynamic")
+    assert r["quantization"]["calib_samples"] == 16
+    assert len(r["quantization"]["calib_data_sha256"]) == 64
+    # every conv of the int8 models is a fused int8 kernel in ORT's optimized graph
+    for m in ("model", "encoder"):
+        og = r["optimized_graph"][f"{m}.int8.onnx"]
+        assert og["all_convs_int8"] and og["float_convs"] == 0 and og["int8_convs"] == 5
+        assert og["generic_int8_ops"] == []
+    assert r["files"]["model.int8.onnx"]["nodes"].get("QuantizeLinear", 0) > 0
+    assert "QuantizeLinear" not in r["files"]["model.fp32.onnx"]["nodes"]
+    # no float cast or quantize of the input pixels: the stem reads the uint8 frame
+    assert "Cast" not in r["files"]["encoder.int8.onnx"]["nodes"]
+    # parity on real frames
+    p = r["parity"]
+    assert p["torch_vs_fp32_batch1_max_abs_m"] < 1e-4
+    assert p["torch_vs_fp32_batch3_max_abs_m"] < 1e-4
+    assert p["streaming_vs_window_fp32_max_abs_m"] < 1e-5
+    assert 0 < p["int8_vs_fp32_max_abs_m"] < 0.5
+
+
+def test_fp32_matches_torch_at_batch_1_and_3(exported_dir, trained_run):
+    import torch
+
+    model, cfg, ds, w = _test_windows(trained_run)
+    sess = _session(exported_dir / "model.fp32.onnx")
+    (inp,) = sess.get_inputs()
+    assert inp.name == "frames" and inp.type == "tensor(uint8)"
+    assert inp.shape[1:] == [cfg.data.n_past, cfg.data.image_height, cfg.data.image_width, 3]
+    for b in (1, 3):
+        frames = ds.frames[w.frame_idx[:b]]
+        got = sess.run(None, {"frames": frames})[0]
+        with torch.no_grad():
+            ref = model(torch.from_numpy(frames), None).numpy()
+        assert got.shape == (b, 2 * cfg.data.horizon)
+        np.testing.assert_allclose(got, ref, atol=1e-4)
+    # int8 runs at batch 1 and 3 too, close to fp32
+    q = _session(exported_dir / "model.int8.onnx")
+    for b in (1, 3):
+        frames = ds.frames[w.frame_idx[:b]]
+        a, c = q.run(None, {"frames": frames})[0], sess.run(None, {"frames": frames})[0]
+        assert a.shape == c.shape and np.abs(a - c).max() < 0.5
+
+
+def test_streaming_chain_equals_window_fp32(exported_dir, trained_run):
+    _, cfg, ds, w = _test_windows(trained_run)
+    win = _session(exported_dir / "model.fp32.onnx")
+    enc = _session(exported_dir / "encoder.fp32.onnx")
+    tmp = _session(exported_dir / "temporal.fp32.onnx")
+    # streaming: the encoder runs once per frame, features are cached and reused
+    cache = {}
+    for i in np.unique(w.frame_idx):
+        cache[i] = enc.run(None, {"frame": ds.frames[i:i + 1]})[0][0]
+    for k in range(len(w)):
+        feats = np.stack([cache[i] for i in w.frame_idx[k]])[None]
+        chain = tmp.run(None, {"features": feats})[0]
+        window = win.run(None, {"frames": ds.frames[w.frame_idx[k]][None]})[0]
+        np.testing.assert_allclose(chain, window, atol=1e-5)
+
+
+def test_metadata(exported_dir, trained_run):
+    from edgetraj.onnx_metadata import read_metadata
+    from edgetraj.train import load_run
+
+    _, cfg, _ = load_run(trained_run)
+    for m, kind in zip(MODELS, ("window", "encoder", "temporal"), strict=True):
+        for p in ("fp32", "int8"):
+            meta = read_metadata(exported_dir / f"{m}.{p}.onnx")
+            assert meta["edgetraj.kind"] == kind and meta["edgetraj.precision"] == p
+            assert meta["edgetraj.n_past"] == cfg.data.n_past == 3
+            assert meta["edgetraj.horizon"] == 3
+            assert meta["edgetraj.image_width"] == 64 and meta["edgetraj.image_height"] == 48
+            assert meta["edgetraj.offsets_s"] == pytest.approx([0.5, 1.0, 1.5])
+            assert meta["edgetraj.dt"] == 0.5
+            assert meta["edgetraj.odometry"] is False
+            assert meta["edgetraj.config"] == json.loads(json.dumps(cfg.to_dict()))
+            assert meta["edgetraj.normalisation"]["input_scale"] == "1/255"
+            assert len(meta["edgetraj.normalisation"]["mean"]) == 3
+            assert meta["edgetraj.units"].startswith("metres")
+            assert meta["edgetraj.version"]
+            if kind != "window":
+                assert meta["edgetraj.feature_size"] == cfg.model.enc_fc2
+    assert read_metadata(exported_dir / "model.int8.onnx")["edgetraj.input_layout"] == \
+        "NTHWC uint8 RGB"
+
+
+def test_read_metadata_is_torch_free(exported_dir):
+    code = ("import sys; from edgetraj.onnx_metadata import read_metadata; "
+            f"m = read_metadata({str(exported_dir / 'model.int8.onnx')!r}); "
+            "assert m['edgetraj.n_past'] == 3; assert 'torch' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_read_metadata_errors(tmp_path):
+    from edgetraj.onnx_metadata import read_metadata
+
+    with pytest.raises(EdgetrajError, match="not found"):
+        read_metadata(tmp_path / "nope.onnx")
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(EdgetrajError, match="bad.onnx"):
+        read_metadata(bad)
+
+
+def _cli(*args):
+    from click.testing import CliRunner
+
+    from edgetraj.cli import cli
+
+    return CliRunner().invoke(cli, list(args))
+
+
+def test_gate_fails_keeps_files_and_exits_1(trained_run, tmp_path):
+    out = tmp_path / "exp"
+    res = _cli("export", "--run", str(trained_run), "--out", str(out), "--int8",
+               "--no-streaming", "--calib-samples", "8", "--max-ade-increase", "-1")
+    assert res.exit_code == 1, res.output
+    assert "INT8 ADE" in res.output and "FP32" in res.output
+    r = json.loads((out / "export.json").read_text())
+    assert r["status"] == "failed" and not r["accuracy"]["passed"]
+    assert r["accuracy"]["max_ade_increase_rel"] == -1
+    assert r["accuracy"]["int8"]["ade_m"] > 0 and r["accuracy"]["fp32"]["ade_m"] > 0
+    assert (out / "model.int8.onnx").is_file() and (out / "model.fp32.onnx").is_file()
+    assert not (out / "encoder.fp32.onnx").exists()
+
+
+def test_interrupted_export_leaves_previous_artefacts(trained_run, tmp_path, monkeypatch):
+    from edgetraj import quantize
+    from edgetraj.export import export_run
+
+    out = tmp_path / "exp"
+    export_run(trained_run, out, int8=False, streaming=True)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert set(before) == {"model.fp32.onnx", "encoder.fp32.onnx", "temporal.fp32.onnx",
+                           "export.json"}
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt  # the user hits ctrl-C while the INT8 model is built
+
+    monkeypatch.setattr(quantize, "quantize_model", boom)
+    with pytest.raises(KeyboardInterrupt):
+        export_run(trained_run, out, int8=True, streaming=True, calib_samples=4)
+    after = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert after == before  # same files, same bytes, no temporary folder left behind
+
+
+def test_bad_run_folders_exit_2(trained_run, tmp_path):
+    from edgetraj.export import export_run
+
+    broken = tmp_path / "run"
+    shutil.copytree(trained_run, broken)
+    (broken / "model.safetensors").write_bytes(b"not a checkpoint")
+    with pytest.raises(EdgetrajError, match="corrupt checkpoint"):
+        export_run(broken, tmp_path / "o1")
+    (broken / "model.safetensors").unlink()
+    res = _cli("export", "--run", str(broken), "--out", str(tmp_path / "o2"))
+    assert res.exit_code == 2 and "model.safetensors: missing" in res.output
+    assert len(res.output.strip().splitlines()) == 1
+    shutil.copy(trained_run / "model.safetensors", broken / "model.safetensors")
+    cfg = json.loads((broken / "config.json").read_text())
+    cfg["model"]["wings"] = 2
+    (broken / "config.json").write_text(json.dumps(cfg))
+    res = _cli("export", "--run", str(broken), "--out", str(tmp_path / "o3"))
+    assert res.exit_code == 2 and "unknown field model.wings" in res.output
+    assert not (tmp_path / "o1").exists() and not (tmp_path / "o3").exists()
+
+
+def test_calibration_frames_of_wrong_size_exit_2(trained_run, tmp_path):
+    from conftest import write_synthetic_recording
+
+    rec = write_synthetic_recording(tmp_path / "small", n_frames=12, image_size=(640, 480))
+    res = _cli("export", "--run", str(trained_run), "--out", str(tmp_path / "o"), "--int8",
+               "--calib-data", str(rec))
+    assert res.exit_code == 2, res.output
+    assert "640x480" in res.output and "800x600" in res.output
+    assert not (tmp_path / "o").exists()
