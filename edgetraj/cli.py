@@ -58,6 +58,40 @@ def inspect(recording, as_json):
 
 
 @cli.command()
+@click.option("--run", "run", required=True, type=click.Path(), help="Run folder from train.")
+@click.option("--out", default="export", show_default=True, type=click.Path())
+@click.option("--int8/--no-int8", default=False, show_default=True,
+              help="Also write INT8 models (static QDQ) and run the accuracy gate.")
+@click.option("--calib-data", type=click.Path(), default=None,
+              help="Recording for calibration and the gate (default: the run's recordings).")
+@click.option("--calib-samples", type=int, default=128, show_default=True,
+              help="Training-split windows to calibrate on.")
+@click.option("--calibration", type=click.Choice(["minmax", "entropy", "percentile"]),
+              default="minmax", show_default=True)
+@click.option("--per-channel/--per-tensor", default=True, show_default=True)
+@click.option("--max-ade-increase", type=float, default=0.02, show_default=True,
+              help="Relative INT8-vs-FP32 test ADE increase allowed (0.02 = 2 %); else exit 1.")
+@click.option("--streaming/--no-streaming", default=True, show_default=True,
+              help="Also write encoder.* and temporal.* for frame-by-frame inference.")
+@click.option("--lstm", type=click.Choice(["fp32", "dynamic"]), default="fp32",
+              show_default=True, help="INT8 models: keep the LSTM FP32 or DynamicQuantizeLSTM.")
+@click.option("--json", "as_json", is_flag=True)
+def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
+           max_ade_increase, streaming, lstm, as_json):
+    """ONNX export (FP32, optional INT8) with parity checks and the INT8 accuracy gate."""
+    from edgetraj.export import export_run, format_report
+
+    r = export_run(run, out, int8=int8, calib_data=calib_data, calib_samples=calib_samples,
+                   calibration=calibration, per_channel=per_channel,
+                   max_ade_increase=max_ade_increase, streaming=streaming, lstm=lstm,
+                   log=lambda m: click.echo(m, err=True))
+    click.echo(json.dumps(r, indent=2) if as_json else format_report(r))
+    if r["status"] != "ok":
+        raise EdgetrajError(f"{out}/export.json: {r['failure']} (files kept, marked failed)",
+                            exit_code=1)
+
+
+@cli.command()
 @click.option("--level", type=click.Choice(["1", "2"]), default="1", show_default=True,
               help="1: 1000 frames, light traffic; 2: 5000 frames, dense traffic.")
 @click.option("--out", required=True, type=click.Path(), help="Recording folder to write.")
