@@ -58,6 +58,46 @@ def inspect(recording, as_json):
 
 
 @cli.command()
+@click.argument("models", nargs=-1, type=click.Path())
+@click.option("--threads", type=int, default=2, show_default=True,
+              help="Cores to pin to (the first N allowed) and intra-op threads.")
+@click.option("--warmup", type=int, default=50, show_default=True, help="Untimed rounds.")
+@click.option("--runs", type=int, default=500, show_default=True, help="Timed rounds.")
+@click.option("--batch", type=int, default=1, show_default=True)
+@click.option("--streaming", "streaming", nargs=2, multiple=True, type=click.Path(),
+              metavar="ENCODER TEMPORAL", help="One new frame through encoder + temporal head "
+              "(repeatable).")
+@click.option("--torch", "torch_run", type=click.Path(), default=None, metavar="RUN",
+              help="Also time the run's PyTorch eager FP32 model.")
+@click.option("--openvino", "openvino", multiple=True, type=click.Path(), metavar="MODEL",
+              help="Also time this ONNX file with OpenVINO (extra 'bench'; skipped if absent).")
+@click.option("--data", type=click.Path(), default=None, metavar="REC",
+              help="Feed real frames of this recording instead of fixed-seed tensors.")
+@click.option("--spinning", type=click.Choice(["auto", "on", "off"]), default="auto",
+              show_default=True, help="ORT thread spinning (auto: see docs/bench.md).")
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
+@click.option("--markdown", is_flag=True, help="Print a markdown table.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def bench(models, threads, warmup, runs, batch, streaming, torch_run, openvino, data, spinning,
+          as_json, markdown, quiet):
+    """Latency of ONNX models on pinned cores, interleaved run by run, side by side."""
+    from edgetraj.bench import format_markdown, format_table, run_bench
+
+    if as_json and markdown:
+        raise EdgetrajError("--json and --markdown: choose one")
+    n = len(models) + len(streaming) + len(openvino) + (torch_run is not None)
+    r = run_bench(list(models), threads=threads, warmup=warmup, runs=runs, batch=batch,
+                  streaming=[tuple(p) for p in streaming], torch_run=torch_run, data=data,
+                  progress=not quiet and (warmup + runs) * max(n, 1) >= 2000,
+                  openvino=list(openvino), spinning={"auto": None, "on": True,
+                                                     "off": False}[spinning])
+    if as_json:
+        _echo_json(r)
+    else:
+        click.echo(format_markdown(r) if markdown else format_table(r))
+
+
+@cli.command()
 @click.option("--run", "run", required=True, type=click.Path(), help="Run folder from train.")
 @click.option("--out", default="export", show_default=True, type=click.Path())
 @click.option("--int8/--no-int8", default=False, show_default=True,

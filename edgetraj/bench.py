@@ -1,0 +1,629 @@
+"""`edgetraj bench`: latency of ONNX models on pinned CPU cores, measured side by side.
+
+How it measures (and why):
+- the process is pinned to the first `threads` allowed cores and every runtime gets that many
+  intra-op threads, so figures mean "on N cores of this machine", not "on whatever was free";
+- the models run interleaved, round by round (A B C A B C ...), so drift on a shared machine
+  (turbo, a neighbour's job, thermal) hits all of them alike; besides the p50 ratio we report
+  the median of the per-round ratios, which is what CI judges;
+- every model of a round gets the same input (real windows of a recording with `data`, else
+  a small pool of fixed-seed tensors of the declared shape: latency does not depend on the
+  pixel values, but cycling a pool keeps caches honest);
+- the garbage collector is paused while timing (collections run between chunks instead) so a
+  GC pass does not land in one model's sample;
+- current RSS is sampled between chunks: a soak run (`--runs 100000`) shows whether memory
+  grows after warm-up.
+
+Torch is imported only for the eager baseline (`torch_run`); OpenVINO only when asked for.
+"""
+
+from __future__ import annotations
+
+import gc
+import importlib.metadata
+import os
+import platform
+import resource
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from edgetraj.errors import EdgetrajError
+
+CPU_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_tile",
+             "amx_int8", "amx_bf16")
+POOL_SIZE = 8  # distinct fixed-seed inputs cycled when no recording is given
+SEED = 0
+
+
+@dataclass
+class Runner:
+    """One thing to time: `step(i)` runs it once on input number i of the shared pool."""
+
+    name: str
+    kind: str  # onnxruntime | streaming | torch | openvino
+    step: Callable[[int], object]
+    info: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+def latency_stats(times_ns: Sequence[float] | np.ndarray, batch: int = 1) -> dict:
+    """Per-run latencies (ns) -> p50/p90/p99/mean/std/min/max in ms, runs, samples per second."""
+    t = np.asarray(times_ns, dtype=np.float64) / 1e6
+    if t.size == 0:
+        raise EdgetrajError("runs: no timed runs to summarise")
+    mean = float(t.mean())
+    return {
+        "p50_ms": float(np.percentile(t, 50)), "p90_ms": float(np.percentile(t, 90)),
+        "p99_ms": float(np.percentile(t, 99)), "mean_ms": mean, "std_ms": float(t.std()),
+        "min_ms": float(t.min()), "max_ms": float(t.max()), "runs": int(t.size),
+        "throughput_per_s": batch * 1000.0 / mean if mean > 0 else float("inf"),
+    }
+
+
+def per_round_ratio_median(times: np.ndarray, j: int, ref: int = 0) -> float:
+    """Median over rounds of times[r, j] / times[r, ref]: robust to drift and outliers."""
+    return float(np.median(times[:, j] / times[:, ref]))
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+def current_rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        pages = int(f.read().split()[1])
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+
+
+def interleave(runners: Sequence[Runner], warmup: int, runs: int, pool_size: int,
+               progress: bool = False) -> tuple[np.ndarray, dict]:
+    """Run every runner once per round, in order, for `warmup` untimed then `runs` timed
+    rounds. Returns (times_ns of shape (runs, len(runners)), memory figures)."""
+    total = warmup + runs
+    times = np.zeros((runs, len(runners)), dtype=np.float64)
+    chunk = max(1, min(1000, total // 100))
+    bar = _progress_bar(total, progress)
+    samples: list[float] = []
+    rss_after_warmup = None
+    clock = time.perf_counter_ns
+    gc_was_enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        r = 0
+        while r < total:
+            end = min(total, r + chunk, warmup if r < warmup else total)
+            for k in range(r, end):
+                i = k % pool_size
+                row = k - warmup
+                for j, runner in enumerate(runners):
+                    t0 = clock()
+                    runner.step(i)
+                    t1 = clock()
+                    if row >= 0:
+                        times[row, j] = t1 - t0
+            gc.collect()
+            if end == warmup:
+                rss_after_warmup = current_rss_mb()
+            elif end > warmup:
+                samples.append(current_rss_mb())
+            if bar is not None:
+                bar.update(end - r)
+            r = end
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+        if bar is not None:
+            bar.close()
+    if rss_after_warmup is None:  # warmup == 0
+        rss_after_warmup = samples[0] if samples else current_rss_mb()
+    end_rss = samples[-1] if samples else current_rss_mb()
+    memory = {
+        "peak_rss_mb": round(max([peak_rss_mb(), rss_after_warmup] + samples), 1),
+        "rss_after_warmup_mb": round(rss_after_warmup, 1),
+        "rss_end_mb": round(end_rss, 1),
+        "rss_max_after_warmup_mb": round(max(samples + [rss_after_warmup]), 1),
+        "rss_growth_after_warmup_mb": round(end_rss - rss_after_warmup, 1),
+        "rss_samples": len(samples),
+    }
+    return times, memory
+
+
+def _progress_bar(total: int, enabled: bool):
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:  # tqdm is in the train extra; the runtime image may lack it
+        return None
+    return tqdm(total=total, desc="bench", unit="round", file=sys.stderr, leave=False)
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def _ort_type(t: str) -> np.dtype | None:
+    return {"tensor(uint8)": np.uint8, "tensor(float)": np.float32}.get(t)
+
+
+def _metadata(sess) -> dict:
+    try:
+        return dict(sess.get_modelmeta().custom_metadata_map)
+    except Exception:
+        return {}
+
+
+def _meta_int(meta: dict, key: str) -> int | None:
+    try:
+        return int(meta[key])
+    except (KeyError, ValueError, TypeError):
+        return None
+
+
+def _resolve(path, inp, want: list, meta_keys: list) -> tuple[int, ...]:
+    """Concrete dims of an input: fixed dims kept (a mismatch with `want` is an error),
+    symbolic ones taken from `want` or the named metadata key."""
+    dims = []
+    for k, d in enumerate(inp.shape):
+        w = want[k] if k < len(want) else None
+        if isinstance(d, int) and d > 0:
+            if w is not None and d != w:
+                raise EdgetrajError(f"{path}: input '{inp.name}' dim {k} is fixed at {d}, "
+                                    f"but {w} is needed (e.g. --batch {w})" if k == 0 else
+                                    f"{path}: input '{inp.name}' dim {k} is {d}, expected {w}")
+            dims.append(d)
+        elif w is not None:
+            dims.append(w)
+        else:
+            key = meta_keys[k] if k < len(meta_keys) else None
+            raise EdgetrajError(f"{path}: input '{inp.name}' dim {k} is symbolic ({d}) and "
+                                f"the model has no {key or 'metadata'} to fix it")
+    return tuple(dims)
+
+
+def _image_input(path, sess, rank: int, what: str):
+    imgs = [i for i in sess.get_inputs() if i.type == "tensor(uint8)"]
+    if len(imgs) != 1 or len(imgs[0].shape) != rank:
+        got = ", ".join(f"'{i.name}' {i.type} rank {len(i.shape)}" for i in sess.get_inputs())
+        raise EdgetrajError(f"{path}: not {what} (inputs: {got})")
+    return imgs[0]
+
+
+def _meta_dims(meta: dict, *keys: str) -> list:
+    return [_meta_int(meta, k) for k in keys]
+
+
+class InputPool:
+    """Fixed-seed (or recording) inputs shared by all runners, keyed by shape."""
+
+    def __init__(self, batch: int, data: str | os.PathLike | None = None):
+        self.batch, self.data = batch, data
+        self._frames: dict[tuple[int, int], np.ndarray] = {}
+        self._cache: dict[tuple, list[np.ndarray]] = {}
+        self.size = POOL_SIZE
+
+    def _recording_frames(self, h: int, w: int) -> np.ndarray:
+        if (h, w) not in self._frames:
+            from edgetraj.frames import load_frames
+            from edgetraj.recording import load_recording
+
+            rec = load_recording(self.data)
+            self._frames[(h, w)] = load_frames(rec, w, h)
+        return self._frames[(h, w)]
+
+    def windows(self, shape: tuple[int, ...]) -> list[np.ndarray]:
+        """uint8 (B, n, H, W, 3) batches: consecutive windows of the recording, or noise."""
+        key = ("win", shape)
+        if key not in self._cache:
+            b, n, h, w, _ = shape
+            if self.data is None:
+                rng = np.random.default_rng(SEED)
+                self._cache[key] = [rng.integers(0, 256, shape, dtype=np.uint8)
+                                    for _ in range(self.size)]
+            else:
+                f = self._recording_frames(h, w)
+                if len(f) < n:
+                    raise EdgetrajError(f"{self.data}: {len(f)} frames, fewer than the "
+                                        f"model's window of {n}")
+                starts = np.arange(len(f) - n + 1)
+                self._cache[key] = [
+                    np.ascontiguousarray(np.stack([f[s:s + n] for s in
+                                                   np.roll(starts, -k * b)[:b] % len(starts)]))
+                    for k in range(self.size)]
+        return self._cache[key]
+
+    def frames(self, shape: tuple[int, ...]) -> list[np.ndarray]:
+        """uint8 (B, H, W, 3): the newest frame of each window of `windows`."""
+        key = ("frame", shape)
+        if key not in self._cache:
+            b, h, w, _ = shape
+            if self.data is None:
+                rng = np.random.default_rng(SEED + 1)
+                self._cache[key] = [rng.integers(0, 256, shape, dtype=np.uint8)
+                                    for _ in range(self.size)]
+            else:
+                f = self._recording_frames(h, w)
+                self._cache[key] = [np.ascontiguousarray(f[(np.arange(b) + k * b) % len(f)])
+                                    for k in range(self.size)]
+        return self._cache[key]
+
+    def floats(self, shape: tuple[int, ...], salt: int) -> list[np.ndarray]:
+        """float32 side inputs (odometry, cached features): fixed-seed, small values. Their
+        values do not change the cost of an LSTM or a linear layer."""
+        key = ("float", shape, salt)
+        if key not in self._cache:
+            rng = np.random.default_rng(SEED + 100 + salt)
+            self._cache[key] = [rng.normal(0, 1, shape).astype(np.float32)
+                                for _ in range(self.size)]
+        return self._cache[key]
+
+
+def _float_feeds(path, sess, skip: set, batch: int, n: int, pool: InputPool) -> dict:
+    feeds = {}
+    for k, inp in enumerate(sess.get_inputs()):
+        if inp.name in skip:
+            continue
+        if _ort_type(inp.type) is not np.float32:
+            raise EdgetrajError(f"{path}: input '{inp.name}' has type {inp.type}; only a uint8 "
+                                f"image input and float32 side inputs are supported")
+        want = [batch, n] + [None] * (len(inp.shape) - 2)
+        feeds[inp.name] = pool.floats(_resolve(path, inp, want, []), k)
+    return feeds
+
+
+# --------------------------------------------------------------------------- runners
+
+
+def window_runner(path, threads: int, batch: int, pool: InputPool, spinning: bool) -> Runner:
+    """An ONNX window model: uint8 frames (B, n, H, W, 3) [+ float side inputs]."""
+    from edgetraj.runtime.session import describe_options, make_session
+
+    sess = make_session(path, threads=threads, spinning=spinning)
+    meta = _metadata(sess)
+    img = _image_input(path, sess, 5, "a window model with an image-sequence input "
+                       "(uint8 (batch, n, H, W, 3))")
+    shape = _resolve(path, img, [batch] + _meta_dims(meta, "edgetraj.n_past",
+                                                     "edgetraj.image_height",
+                                                     "edgetraj.image_width") + [3],
+                     ["batch", "edgetraj.n_past", "edgetraj.image_height",
+                      "edgetraj.image_width"])
+    frames = pool.windows(shape)
+    side = _float_feeds(path, sess, {img.name}, batch, shape[1], pool)
+    feeds = [{img.name: frames[i], **{k: v[i] for k, v in side.items()}}
+             for i in range(pool.size)]
+    run = sess.run
+    return Runner(Path(path).name, "onnxruntime", lambda i: run(None, feeds[i]), {
+        "path": str(path), "input_shape": list(shape), "precision": meta.get("edgetraj.precision"),
+        "model_kind": meta.get("edgetraj.kind", "window"),
+        "session": describe_options(threads, spinning)})
+
+
+def streaming_runner(encoder, temporal, threads: int, batch: int, pool: InputPool,
+                     spinning: bool) -> Runner:
+    """One new frame through the encoder, the feature cache rolled, then the temporal head:
+    the per-frame cost of a deployed streaming predictor."""
+    from edgetraj.runtime.session import describe_options, make_session
+
+    enc = make_session(encoder, threads=threads, spinning=spinning)
+    tmp = make_session(temporal, threads=threads, spinning=spinning)
+    emeta, tmeta = _metadata(enc), _metadata(tmp)
+    img = _image_input(encoder, enc, 4, "a streaming encoder with one image input "
+                       "(uint8 (batch, H, W, 3))")
+    fshape = _resolve(encoder, img, [batch] + _meta_dims(emeta, "edgetraj.image_height",
+                                                         "edgetraj.image_width") + [3],
+                      ["batch", "edgetraj.image_height", "edgetraj.image_width"])
+    outs = enc.get_outputs()
+    fout = next((o for o in outs if o.name == "feature"), outs[0])
+    f_enc = fout.shape[1] if len(fout.shape) == 2 and isinstance(fout.shape[1], int) else \
+        _meta_int(emeta, "edgetraj.feature_size")
+    if len(fout.shape) != 2 or f_enc is None:
+        raise EdgetrajError(f"{encoder}: output '{fout.name}' is not a (batch, F) feature")
+    tins = tmp.get_inputs()
+    if any(i.type == "tensor(uint8)" for i in tins):
+        raise EdgetrajError(f"{temporal}: not a temporal head (it takes an image input); "
+                            f"--streaming takes ENCODER then TEMPORAL")
+    tin = next((i for i in tins if i.name == "features"), tins[0])
+    if len(tin.shape) != 3 or _ort_type(tin.type) is not np.float32:
+        raise EdgetrajError(f"{temporal}: input '{tin.name}' is not float32 (batch, n, F)")
+    f_tmp = tin.shape[2] if isinstance(tin.shape[2], int) else \
+        _meta_int(tmeta, "edgetraj.feature_size")
+    if f_tmp != f_enc:
+        raise EdgetrajError(f"--streaming {encoder} {temporal}: feature size mismatch "
+                            f"(encoder outputs {f_enc}, temporal head expects {f_tmp})")
+    cshape = _resolve(temporal, tin, [batch, _meta_int(tmeta, "edgetraj.n_past"), f_enc],
+                      ["batch", "edgetraj.n_past", "edgetraj.feature_size"])
+    frames = pool.frames(fshape)
+    side = _float_feeds(temporal, tmp, {tin.name}, batch, cshape[1], pool)
+    cache = np.zeros(cshape, np.float32)
+    enc_feeds = [{img.name: frames[i]} for i in range(pool.size)]
+    tmp_feeds = [{tin.name: cache, **{k: v[i] for k, v in side.items()}}
+                 for i in range(pool.size)]
+    erun, trun, fname = enc.run, tmp.run, fout.name
+
+    def step(i: int):
+        (feat,) = erun([fname], enc_feeds[i])
+        cache[:, :-1] = cache[:, 1:]  # oldest feature out, newest in (in place: no alloc)
+        cache[:, -1] = feat
+        return trun(None, tmp_feeds[i])
+
+    return Runner(f"streaming {Path(encoder).name} + {Path(temporal).name}", "streaming", step, {
+        "encoder": str(encoder), "temporal": str(temporal), "frame_shape": list(fshape),
+        "feature_size": int(f_enc), "n_past": int(cshape[1]),
+        "precision": emeta.get("edgetraj.precision"),
+        "session": describe_options(threads, spinning)})
+
+
+def torch_runner(run, threads: int, batch: int, pool: InputPool) -> Runner:
+    """The PyTorch eager FP32 model of a run folder (the baseline a user starts from)."""
+    import torch
+
+    from edgetraj.train import load_run
+
+    model, cfg, _ = load_run(run)
+    torch.set_num_threads(threads)
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:  # can only be set once per process, before any parallel work
+        pass
+    d = cfg.data
+    shape = (batch, d.n_past, d.image_height, d.image_width, 3)
+    frames = [torch.from_numpy(a) for a in pool.windows(shape)]
+    odo = ([torch.from_numpy(a) for a in pool.floats((batch, d.n_past, 2), 0)]
+           if cfg.model.odometry else [None] * pool.size)
+
+    def step(i: int):
+        with torch.inference_mode():
+            return model(frames[i], odo[i])
+
+    return Runner(f"torch eager {Path(run).name}", "torch", step, {
+        "run": str(run), "input_shape": list(shape), "precision": "fp32",
+        "torch_threads": torch.get_num_threads(), "torch_interop_threads":
+            torch.get_num_interop_threads()})
+
+
+def openvino_runner(path, threads: int, batch: int, pool: InputPool) -> Runner:
+    """OpenVINO's CPU plugin on the same ONNX file, default precision (bf16 where AMX is)."""
+    import openvino as ov
+
+    core = ov.Core()
+    compiled = core.compile_model(str(path), "CPU", {
+        "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1})
+    inputs = compiled.inputs
+    imgs = [p for p in inputs if p.get_element_type() == ov.Type.u8]
+    if len(imgs) != 1 or imgs[0].get_partial_shape().rank.get_length() != 5:
+        raise EdgetrajError(f"{path}: not a window model with an image-sequence input")
+    # Shapes come from the same ORT-side resolution so both runtimes see the same tensors.
+    from edgetraj.runtime.session import make_session
+
+    sess = make_session(path, threads=1, optimization="disable")
+    meta = _metadata(sess)
+    img = _image_input(path, sess, 5, "a window model with an image-sequence input")
+    shape = _resolve(path, img, [batch] + _meta_dims(meta, "edgetraj.n_past",
+                                                     "edgetraj.image_height",
+                                                     "edgetraj.image_width") + [3],
+                     ["batch", "edgetraj.n_past", "edgetraj.image_height",
+                      "edgetraj.image_width"])
+    frames = pool.windows(shape)
+    side = _float_feeds(path, sess, {img.name}, batch, shape[1], pool)
+    del sess
+    feeds = [{img.name: frames[i], **{k: v[i] for k, v in side.items()}}
+             for i in range(pool.size)]
+    req = compiled.create_infer_request()
+
+    def prop(name):
+        try:
+            return str(compiled.get_property(name))
+        except Exception:
+            return None
+
+    return Runner(f"openvino {Path(path).name}", "openvino", lambda i: req.infer(feeds[i]), {
+        "path": str(path), "input_shape": list(shape), "openvino": ov.__version__,
+        "inference_precision": prop("INFERENCE_PRECISION_HINT"),
+        "inference_threads": prop("INFERENCE_NUM_THREADS"),
+        "precision": meta.get("edgetraj.precision")})
+
+
+# --------------------------------------------------------------------------- the bench
+
+
+def pin_cores(threads) -> list[int]:
+    """The first `threads` cores of those this process may use (raises on a bad count)."""
+    allowed = sorted(os.sched_getaffinity(0))
+    if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
+        raise EdgetrajError(f"--threads {threads}: must be at least 1")
+    if threads > len(allowed):
+        raise EdgetrajError(f"--threads {threads}: only {len(allowed)} core(s) available to "
+                            f"this process ({','.join(map(str, allowed))})")
+    return allowed[:threads]
+
+
+def _streaming_pairs(streaming) -> list[tuple]:
+    if not streaming:
+        return []
+    if isinstance(streaming[0], (str, os.PathLike)):
+        streaming = [streaming]
+    pairs = []
+    for p in streaming:
+        if len(p) != 2:
+            raise EdgetrajError(f"--streaming: expected ENCODER TEMPORAL, got {list(p)}")
+        pairs.append(tuple(p))
+    return pairs
+
+
+def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup: int = 50,
+              runs: int = 500, batch: int = 1, streaming=None, torch_run=None, data=None,
+              progress: bool = False, openvino: Sequence[str | os.PathLike] = (),
+              spinning: bool | None = None) -> dict:
+    """Benchmark window models (and optionally streaming pairs, OpenVINO on ONNX files, the
+    torch eager model of a run) interleaved on `threads` pinned cores.
+
+    `streaming` is one (encoder, temporal) pair or a list of pairs. `spinning` None means:
+    ORT thread spinning on for a lone window session, off as soon as two or more sessions run
+    back to back (measured in the export issue: a spinning pool starves the next session).
+    Returns a JSON-ready dict (see docs/bench.md for the keys).
+    """
+    for name, v, lo in (("--warmup", warmup, 0), ("--runs", runs, 1), ("--batch", batch, 1)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+            raise EdgetrajError(f"{name} {v}: must be a whole number >= {lo}")
+    models, openvino = [os.fspath(m) for m in models], [os.fspath(m) for m in openvino]
+    pairs = _streaming_pairs(streaming)
+    if not (models or pairs or torch_run or openvino):
+        raise EdgetrajError("nothing to benchmark: give MODEL.onnx, --streaming or --torch")
+    cores = pin_cores(threads)
+    n_sessions = len(models) + 2 * len(pairs)
+    if spinning is None:
+        spinning = n_sessions == 1 and not openvino and not torch_run
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, cores)
+    pool = InputPool(batch, data)
+    skipped = []
+    try:
+        runners = [window_runner(m, threads, batch, pool, spinning) for m in models]
+        for m in openvino:
+            try:
+                import openvino  # noqa: F401
+            except ImportError:
+                skipped.append({"name": f"openvino {Path(m).name}", "reason":
+                                "openvino is not installed (pip install 'edgetraj[bench]')"})
+                continue
+            runners.append(openvino_runner(m, threads, batch, pool))
+        runners += [streaming_runner(e, t, threads, batch, pool, spinning) for e, t in pairs]
+        if torch_run is not None:
+            runners.append(torch_runner(torch_run, threads, batch, pool))
+        _unique_names(runners)
+        times, memory = interleave(runners, warmup, runs, pool.size, progress)
+    finally:
+        os.sched_setaffinity(0, before)
+    stats = [latency_stats(times[:, j], batch) for j in range(len(runners))]
+    results = [{"name": r.name, "kind": r.kind, **r.info, **s,
+                "ratio_p50": s["p50_ms"] / stats[0]["p50_ms"],
+                "ratio_per_round_median": per_round_ratio_median(times, j)}
+               for j, (r, s) in enumerate(zip(runners, stats, strict=True))]
+    inputs = f"recording {data}" if data is not None else \
+        f"fixed-seed uint8 noise (seed {SEED}, pool of {pool.size})"
+    return {
+        "models": results, "reference": runners[0].name, "skipped": skipped,
+        "settings": {"threads": threads, "warmup": warmup, "runs": runs, "batch": batch,
+                     "order": "interleaved round by round: " + " ".join(r.name for r in runners),
+                     "inputs": inputs, "ort_spinning": bool(spinning),
+                     "gc": "paused while timing, collected between chunks"},
+        "memory": memory,
+        "environment": environment(cores, threads),
+    }
+
+
+def _unique_names(runners: list[Runner]) -> None:
+    seen: dict[str, int] = {}
+    for r in runners:
+        if r.name in seen:
+            seen[r.name] += 1
+            r.name = f"{r.name} #{seen[r.name]}"
+        else:
+            seen[r.name] = 1
+
+
+# --------------------------------------------------------------------------- environment
+
+
+def cpu_info() -> dict:
+    model, flags = platform.processor() or "unknown", set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, val = line.partition(":")
+                key = key.strip()
+                if key == "model name":
+                    model = val.strip()
+                elif key == "flags":
+                    flags = set(val.split())
+                    break
+    except OSError:
+        pass
+    return {"model": model, "flags": {k: k in flags for k in CPU_FLAGS}}
+
+
+def _version(dist: str) -> str | None:
+    try:  # metadata only: never imports the package (torch must stay out of this process)
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def environment(cores: list[int], threads: int) -> dict:
+    import onnxruntime as ort
+
+    return {
+        "cpu": cpu_info(), "machine_cores": os.cpu_count(), "cores_used": cores,
+        "threads": threads, "python": platform.python_version(),
+        "platform": platform.platform(), "onnxruntime": ort.__version__,
+        "numpy": np.__version__, "torch": _version("torch"), "openvino": _version("openvino"),
+        "edgetraj": _version("edgetraj"),
+        "thread_env": {k: os.environ[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
+                       if k in os.environ},
+    }
+
+
+# --------------------------------------------------------------------------- output
+
+_COLUMNS = (("p50 ms", "p50_ms"), ("p90 ms", "p90_ms"), ("p99 ms", "p99_ms"),
+            ("mean ms", "mean_ms"), ("std ms", "std_ms"), ("min ms", "min_ms"),
+            ("runs", "runs"), ("per s", "throughput_per_s"), ("p50 ratio", "ratio_p50"),
+            ("round ratio", "ratio_per_round_median"))
+
+
+def _cells(m: dict) -> list[str]:
+    out = []
+    for _, k in _COLUMNS:
+        v = m[k]
+        out.append(str(v) if k == "runs" else f"{v:.3f}" if k.startswith("ratio") or
+                   k.endswith("_ms") else f"{v:.1f}")
+    return out
+
+
+def _summary_lines(result: dict) -> list[str]:
+    env, s, mem = result["environment"], result["settings"], result["memory"]
+    flags = " ".join(k for k, v in env["cpu"]["flags"].items() if v) or "none"
+    lines = [
+        f"cpu: {env['cpu']['model']} (flags: {flags}); cores used {env['cores_used']} of "
+        f"{env['machine_cores']}",
+        f"onnxruntime {env['onnxruntime']}, torch {env['torch'] or '-'}, openvino "
+        f"{env['openvino'] or '-'}; threads {s['threads']} (ORT intra-op {s['threads']}, "
+        f"inter-op 1, sequential, opt level ALL, spinning {'on' if s['ort_spinning'] else 'off'})",
+        f"batch {s['batch']}, warm-up {s['warmup']}, runs {s['runs']}; inputs: {s['inputs']}",
+        f"peak RSS {mem['peak_rss_mb']} MB; RSS after warm-up {mem['rss_after_warmup_mb']} MB, "
+        f"at end {mem['rss_end_mb']} MB (growth {mem['rss_growth_after_warmup_mb']:+.1f} MB)",
+        f"ratios are to {result['reference']}: 'p50 ratio' = p50 / its p50, 'round ratio' = "
+        f"median over rounds of this run's time / its time in the same round",
+    ]
+    lines += [f"skipped {k['name']}: {k['reason']}" for k in result["skipped"]]
+    return lines
+
+
+def format_table(result: dict) -> str:
+    """A fixed-width table for people, then the settings and environment."""
+    head = ["model"] + [c for c, _ in _COLUMNS]
+    rows = [[m["name"]] + _cells(m) for m in result["models"]]
+    widths = [max(len(r[k]) for r in [head] + rows) for k in range(len(head))]
+    fmt = lambda r: "  ".join(c.ljust(w) if k == 0 else c.rjust(w)  # noqa: E731
+                              for k, (c, w) in enumerate(zip(r, widths, strict=True)))
+    return "\n".join([fmt(head), fmt(["-" * w for w in widths])] + [fmt(r) for r in rows]
+                     + [""] + _summary_lines(result))
+
+
+def format_markdown(result: dict) -> str:
+    """The same as a markdown table (for benchmarks/results and pull requests)."""
+    head = ["model"] + [c for c, _ in _COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1))
+             + "|"]
+    lines += ["| " + " | ".join([m["name"]] + _cells(m)) + " |" for m in result["models"]]
+    return "\n".join(lines + [""] + [f"- {ln}" for ln in _summary_lines(result)]) + "\n"
