@@ -21,12 +21,14 @@ from pathlib import Path
 import numpy as np
 
 from edgetraj.errors import EdgetrajError
+from edgetraj.sim.levels import Level
 
 EPOCH = 1_700_000_000.0  # Timestamp of simulation time 0: fixed, so the seed alone decides
-PNG_COMPRESSION = 1      # fast; the paper's frames are flat colours and compress well anyway
+# PNG: zlib level 1 with the "up" filter encodes our flat-coloured frames about 3x faster than
+# OpenCV's default (adaptive filters) at the same size (about 11 kB a frame).
 
 
-def simulate(out: str | Path, level: int = 1, seed: int = 0, frames: int | None = None,
+def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int | None = None,
              frame_interval: float = 0.5, network: str = "ring", osm: str | Path | None = None,
              overwrite: bool = False, image_size: tuple[int, int] = (800, 600),
              sensor_noise: bool = False, workers: int = 3,
@@ -34,7 +36,8 @@ def simulate(out: str | Path, level: int = 1, seed: int = 0, frames: int | None 
     """Simulate one recording into `out`; returns a summary (also saved as simulation.json,
     without the timings).
 
-    `frames` defaults to the level's (1000 / 5000). `image_size` other than 800x600 keeps the
+    `level` is 1 or 2 (levels.LEVELS) or a custom `levels.Level`. `frames` defaults to the
+    level's (1000 / 5000). `image_size` other than 800x600 keeps the
     camera's field of view (for quick tests). `on_frame(done, total)` reports progress.
     """
     import cv2
@@ -44,7 +47,7 @@ def simulate(out: str | Path, level: int = 1, seed: int = 0, frames: int | None 
     from edgetraj.sim import bev_renderer, levels, sensors, tags, traffic
     from edgetraj.sim import network as netmod
 
-    lvl = levels.get_level(level)
+    lvl = level if isinstance(level, Level) else levels.get_level(level)
     n_frames = lvl.frames if frames is None else int(frames)
     if n_frames < 2:
         raise EdgetrajError(f"--frames {frames}: need at least 2 frames")
@@ -68,7 +71,8 @@ def simulate(out: str | Path, level: int = 1, seed: int = 0, frames: int | None 
         routes = traffic.write_demand(info, lvl, seed, duration, work)
         cfg = traffic.TrafficConfig(
             net_file=str(info.net_file), routes_file=str(routes), seed=seed, frames=n_frames,
-            steps_per_frame=steps_per_frame, warmup_s=lvl.warmup_s, osm=osm is not None)
+            steps_per_frame=steps_per_frame, warmup_s=lvl.warmup_s, osm=osm is not None,
+            bend_edges=info.bend_edges)
         if cfg.osm:
             import sumolib
 
@@ -80,9 +84,12 @@ def simulate(out: str | Path, level: int = 1, seed: int = 0, frames: int | None 
         renderer = bev_renderer.Renderer(static, (w, h))
         timings["static_map_s"] = time.perf_counter() - t0
 
+        png_params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER,
+                      cv2.IMWRITE_PNG_FILTER_UP]
+
         def draw(i: int, frame) -> None:
             img = renderer.render(frame)
-            ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
+            ok, buf = cv2.imencode(".png", img, png_params)
             if not ok:
                 raise RuntimeError(f"PNG encoding failed for frame {i}")
             (tmp / f"{i}.png").write_bytes(buf.tobytes())
@@ -127,7 +134,7 @@ def simulate(out: str | Path, level: int = 1, seed: int = 0, frames: int | None 
         write_recording(tmp, columns)
         tag_counts = Counter(t for ft in frame_tags for t in ft)
         summary = {
-            "level": level, "seed": seed, "frames": n_frames, "frame_interval_s": frame_interval,
+            "level": lvl.level, "seed": seed, "frames": n_frames, "frame_interval_s": frame_interval,
             "network": info.name, "osm": str(osm) if osm is not None else None,
             "image_size": [w, h], "sensor_noise": bool(sensor_noise),
             "traffic": {k: v for k, v in run.summary.items() if k != "pass_events"},

@@ -122,7 +122,12 @@ class StaticMap:
         crossings = [e for e in edges if e.getFunction() == "crossing"]
         normal = [e for e in edges if e.getFunction() == ""]
         internal = [e for e in edges if e.getFunction() == "internal"]
-        # sidewalks first, so that the roads' asphalt covers any overlap at the kerb
+        # junction areas first (their outlines include the sidewalk corners), then sidewalks,
+        # then the roads' asphalt over any overlap at the kerb
+        for node in net.getNodes():
+            shape = node.getShape()
+            if len(shape) >= 3:
+                self._poly(shape, ASPHALT)
         for e in normal:
             for lane in e.getLanes():
                 if _is_sidewalk(lane):
@@ -131,10 +136,6 @@ class StaticMap:
             for lane in e.getLanes():
                 if len(lane.getShape()) >= 3:
                     self._poly(lane.getShape(), SIDEWALK)
-        for node in net.getNodes():
-            shape = node.getShape()
-            if len(shape) >= 3:
-                self._poly(shape, ASPHALT)
         for e in normal + internal:
             for lane in e.getLanes():
                 if not _is_sidewalk(lane) and lane.allows("passenger") or lane.allows("bus"):

@@ -22,9 +22,9 @@ class Level:
 
 
 LEVELS = {
-    1: Level(1, 1000, vehicles_per_hour=500, pedestrians_per_hour=220, walkers_per_hour=120,
+    1: Level(1, 1000, vehicles_per_hour=500, pedestrians_per_hour=400, walkers_per_hour=120,
              slow_share=0.2, fast_share=0.25),
-    2: Level(2, 5000, vehicles_per_hour=1300, pedestrians_per_hour=520, walkers_per_hour=400,
+    2: Level(2, 5000, vehicles_per_hour=1300, pedestrians_per_hour=900, walkers_per_hour=400,
              slow_share=0.2, fast_share=0.25),
 }
 

@@ -33,6 +33,7 @@ EGO_ID = "ego"
 EGO_LENGTH_M = 4.7
 EGO_WIDTH_M = 1.9
 EGO_HEIGHT_M = 1.5
+LAT_FACTOR = 0.15      # sideways speed <= 0.15 x forward speed: at most ~9 deg off the lane
 VIEW_RADIUS_M = 35.0   # actors further than this from the ego are not in the camera's view
 _CROSSING = re.compile(r"^:.*_c\d+$")
 
@@ -71,6 +72,7 @@ class TrafficConfig:
     steps_per_frame: int
     warmup_s: float
     osm: bool = False
+    bend_edges: tuple[str, ...] = ()
     ego_targets: list[str] = field(default_factory=list)  # OSM: where the ego may drive to
 
 
@@ -107,15 +109,18 @@ def write_demand(info: NetworkInfo, level: Level, seed: int, duration_s: float,
     lines.append('    <vTypeDistribution id="mix">')
     for name, vclass, length, width, height, sf, color in VTYPES:
         # lcMaxSpeedLatStanding=0: with --lanechange.duration a car stopped mid-change would
-        # otherwise keep drifting sideways and rotate.
+        # otherwise keep drifting sideways and rotate; lcMaxSpeedLatFactor caps the sideways
+        # speed at a share of the forward speed, so a slow car changing lanes does not turn
+        # across the road (SUMO's angle follows the lateral speed).
         lines.append(
             f'        <vType id="{name}" vClass="{vclass}" length="{length}" width="{width}" '
             f'height="{height}" speedFactor="{sf}" color="{color}" lcMaxSpeedLatStanding="0" '
-            f'probability="{shares[name]:.3f}"/>')
+            f'lcMaxSpeedLatFactor="{LAT_FACTOR}" probability="{shares[name]:.3f}"/>')
     lines.append('    </vTypeDistribution>')
     lines.append(f'    <vType id="ego_t" vClass="passenger" length="{EGO_LENGTH_M}" '
                  f'width="{EGO_WIDTH_M}" height="{EGO_HEIGHT_M}" speedFactor="1" speedDev="0" '
-                 'sigma="0" color="0.1,0.3,0.9" lcMaxSpeedLatStanding="0"/>')
+                 'sigma="0" color="0.1,0.3,0.9" lcMaxSpeedLatStanding="0" '
+                 f'lcMaxSpeedLatFactor="{LAT_FACTOR}"/>')
     lines.append('    <vType id="ped" vClass="pedestrian" speedFactor="normc(1,0.12,0.7,1.3)" '
                  'width="0.5" length="0.3"/>')
     persons: list[tuple[float, str]] = []
@@ -326,6 +331,37 @@ class _EgoPath:
         return (fx + rx) / 2, (fy + ry) / 2, math.atan2(fy - ry, fx - rx), self.s[-1]
 
 
+class _LaneDirections:
+    """Direction of a lane at a position, to keep drawn vehicles aligned with their lane.
+
+    SUMO's vehicle angle follows the lateral speed of a lane change; a car that slows down
+    mid-change then points across the road. We draw the lane's direction plus that offset,
+    capped at what LAT_FACTOR allows (atan 0.15 = 8.5 deg)."""
+
+    MAX_OFFSET = math.atan(LAT_FACTOR)
+
+    def __init__(self, traci):
+        self.traci = traci
+        self.cache: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
+
+    def heading(self, lane_id: str, pos: float, sumo_heading: float) -> float:
+        if not lane_id:
+            return sumo_heading
+        if lane_id not in self.cache:
+            shape = np.array(self.traci.lane.getShape(lane_id), dtype=np.float64)
+            cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(shape, axis=0).T))])
+            length = self.traci.lane.getLength(lane_id)
+            self.cache[lane_id] = (shape, cum, cum[-1] / length if length > 0 else 1.0)
+        shape, cum, factor = self.cache[lane_id]
+        if len(shape) < 2:
+            return sumo_heading
+        j = int(np.clip(np.searchsorted(cum, pos * factor), 1, len(shape) - 1))
+        d = shape[j] - shape[j - 1]
+        lane_h = math.atan2(d[1], d[0])
+        off = (sumo_heading - lane_h + math.pi) % (2 * math.pi) - math.pi
+        return lane_h + max(-self.MAX_OFFSET, min(self.MAX_OFFSET, off))
+
+
 def _child_main(conn, cfg: TrafficConfig) -> None:
     try:
         import libsumo as traci
@@ -392,13 +428,15 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
         teleports += traci.simulation.getStartingTeleportNumber()
         if traci.simulation.getTime() > deadline:
             raise EdgetrajError("the ego could not be inserted (its start is blocked)")
+    lanes = _LaneDirections(traci)
     ego_path = _EgoPath(traci.vehicle.getPosition(EGO_ID), traci.vehicle.getAngle(EGO_ID))
     n_steps = (cfg.frames - 1) * cfg.steps_per_frame + 1
     tr = {k: np.zeros(n_steps) for k in ("t", "x", "y", "heading", "s", "speed_sumo")}
     chunk: list[Frame] = []
     prev_order: dict[str, list[str]] = {}
     prev_lane: dict[str, tuple[str, int]] = {}
-    lane_changes = 0
+    lane_changes = bend_lane_changes = 0
+    last_change: dict[str, float] = {}
     passes: list[dict] = []
     ego_left = False
     for k in range(n_steps):
@@ -431,6 +469,9 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
                 last = prev_lane.get(vid)
                 if last is not None and last[0] == road and last[1] != lane_idx:
                     lane_changes += 1
+                    last_change[vid] = t
+                    if road in cfg.bend_edges:
+                        bend_lane_changes += 1
                 prev_lane[vid] = (road, lane_idx)
             if vid == EGO_ID:
                 continue
@@ -438,14 +479,19 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
             if math.hypot(fx - cx, fy - cy) > VIEW_RADIUS_M:
                 continue
             length = traci.vehicle.getLength(vid)
-            h = math.radians(90.0 - traci.vehicle.getAngle(vid))
+            h = lanes.heading(traci.vehicle.getLaneID(vid), traci.vehicle.getLanePosition(vid),
+                              math.radians(90.0 - traci.vehicle.getAngle(vid)))
             kind = vtype_kind.get(traci.vehicle.getTypeID(vid), -1)
             braking = 1.0 if traci.vehicle.getSignals(vid) & 8 else 0.0
             vehicles.append((fx - 0.5 * length * math.cos(h), fy - 0.5 * length * math.sin(h), h,
                              length, traci.vehicle.getWidth(vid), traci.vehicle.getHeight(vid),
                              traci.vehicle.getSpeed(vid), braking, kind))
             vids.append(vid)
-        passes += _passes(prev_order, lanes_now, t)
+        for p in _passes(prev_order, lanes_now, t):
+            # did the passer change lanes for it (within the last 30 s)?
+            p["passer_changed_lane_s_ago"] = (round(t - last_change[p["passer"]], 1)
+                                              if p["passer"] in last_change else None)
+            passes.append(p)
         prev_order = {road: [v for _, v, _ in sorted(vs)] for road, vs in lanes_now.items()}
         prev_lane = {v: prev_lane[v] for road in lanes_now for _, v, _ in lanes_now[road]}
         persons, pids = [], []
@@ -470,7 +516,8 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
         conn.send(("frames", chunk))
     summary = {
         "teleports": int(teleports), "collisions": int(collisions),
-        "lane_changes": int(lane_changes), "passes": len(passes),
+        "lane_changes": int(lane_changes), "lane_changes_on_bends": int(bend_lane_changes),
+        "passes": len(passes),
         "ego_passes": sum(1 for p in passes if EGO_ID in (p["passer"], p["passed"])),
         "pass_events": passes[:200], "ego_left": ego_left,
         "vehicles_departed_total": int(traci.simulation.getDepartedNumber()),
@@ -499,5 +546,6 @@ def _passes(prev_order: dict[str, list[str]], lanes_now: dict, t: float) -> list
                 # a is behind b now; if a was ahead before, b passed a
                 if rank_before[a] > rank_before[b] and lane[a] != lane[b] \
                         and pos[b] - pos[a] > 0.5:
-                    out.append({"t": t, "edge": road, "passer": b, "passed": a})
+                    out.append({"t": t, "edge": road, "passer": b, "passed": a,
+                                "passer_lane": lane[b], "passed_lane": lane[a]})
     return out
