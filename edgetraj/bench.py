@@ -422,9 +422,10 @@ def openvino_runner(path, threads: int, batch: int, pool: InputPool) -> Runner:
 
     def prop(name):
         try:
-            return str(compiled.get_property(name))
+            v = compiled.get_property(name)
         except Exception:
             return None
+        return v.to_string() if hasattr(v, "to_string") else str(v)
 
     return Runner(f"openvino {Path(path).name}", "openvino", lambda i: req.infer(feeds[i]), {
         "path": str(path), "input_shape": list(shape), "openvino": ov.__version__,
