@@ -53,6 +53,8 @@ _DTYPE_NAMES = {
 _FLOATS = (TensorProto.FLOAT, TensorProto.FLOAT16, TensorProto.BFLOAT16, TensorProto.DOUBLE)
 # ops that only re-label or copy a tensor: followed when tracing constants and Q/DQ sources
 _TRANSPARENT = {"Identity", "Reshape", "Transpose", "Flatten", "Squeeze", "Unsqueeze", "Cast"}
+_RANDOM = {"RandomNormal", "RandomUniform", "RandomNormalLike", "RandomUniformLike",
+           "Multinomial", "Bernoulli"}
 # ops whose output is the input's buffer under another shape (peak memory aliasing)
 _VIEWS = {"Identity", "Reshape", "Flatten", "Squeeze", "Unsqueeze", "Dropout"}
 
@@ -265,10 +267,10 @@ class _Graph:
                 res = False
             elif prod.op_type == "Constant":
                 res = True
-            elif prod.op_type in _TRANSPARENT | {"DequantizeLinear"}:
-                res = all(self.is_const(i) for i in prod.input if i)
-            else:
+            elif prod.op_type in _RANDOM or not any(prod.input):
                 res = False
+            else:  # computed from constants only: folded when the model is loaded
+                res = all(self.is_const(i) for i in prod.input if i)
         self._const[name] = res
         return res
 
@@ -464,8 +466,6 @@ _META_SLOTS = {"QuantizeLinear": (1, 2), "DequantizeLinear": (1, 2),
 def _elementwise(ctx):
     op = ctx.node.op_type
     canonical = _CANONICAL.get(op, op)
-    if op in ("QuantizeLinear", "DequantizeLinear") and ctx.g.is_const(ctx.node.output[0]):
-        return Cost(0, 0, None, canonical, "int8", ())  # a weight's DQ: folded at load time
     precision = None
     if op.startswith("QLinear") or op in ("QuantizeLinear", "DequantizeLinear"):
         precision = "int8"
@@ -519,18 +519,50 @@ def _topk(ctx):
 
 # --- putting it together ------------------------------------------------------------------
 
+_MAC_OPS = {"Conv", "ConvTranspose", "MatMul", "Gemm", "QLinearConv", "QLinearMatMul",
+            "ConvInteger", "MatMulInteger", "MatMulIntegerToFloat", "DynamicQuantizeMatMul",
+            "QGemm", "FusedConv", "FusedGemm", "FusedMatMul", "NhwcConv"}
+_BIAS_PATH = {"DequantizeLinear", "QuantizeLinear", "Identity", "Reshape", "Flatten", "Squeeze",
+              "Unsqueeze", "Transpose", "Cast"}
+
+
+def _after_mac_op(g: _Graph, name: str) -> bool:
+    """Does tensor `name` come straight from a MAC op (through Q/DQ, casts, reshapes, and
+    the dynamic-quantization rescale Mul whose inputs are all computed)?"""
+    for _ in range(20):
+        prod = g.producer.get(name)
+        if prod is None:
+            return False
+        if prod.op_type in _MAC_OPS:
+            return True
+        if prod.op_type == "Mul" and not any(g.is_const(i) for i in prod.input if i):
+            name = prod.input[0]
+        elif prod.op_type in _BIAS_PATH and prod.input:
+            name = prod.input[0]
+        else:
+            return False
+    return False
+
+
 def _param_slots(ctx: Ctx, cost: Cost) -> tuple[int, ...]:
-    """Default rule for elementwise ops: a constant float input with more than one element
-    is a parameter (a bias of a MatMul+Add, a PRelu slope); scalars and integer tensors are
-    constants, not parameters."""
+    """Default rule for elementwise ops: the constant float input of an Add/Sub that follows
+    a MAC op is its bias, a parameter (Linear on a 3-D input exports as MatMul + Add). Other
+    constants (input normalisation, output de-normalisation, clip bounds, shapes) are
+    constants, not parameters: torch holds them as buffers."""
     if cost.param_slots is not None:
         return cost.param_slots
+    node = ctx.node
+    if node.op_type == "PRelu":
+        return (1,)
+    if node.op_type not in ("Add", "Sub"):
+        return ()
+    data = [i for i in node.input if i and not ctx.g.is_const(i)]
+    if not data or not any(_after_mac_op(ctx.g, t) for t in data):
+        return ()
     out = []
-    for i in range(len(ctx.node.input)):
-        if not ctx.is_const(i):
-            continue
-        et, dims = ctx.g.shapes.get(ctx.node.input[i], (0, None))
-        if et in _FLOATS and dims is not None and math.prod(dims) > 1:
+    for i in range(len(node.input)):
+        et, dims = ctx.g.shapes.get(node.input[i], (0, None))
+        if ctx.is_const(i) and et in _FLOATS and dims is not None and math.prod(dims) > 1:
             out.append(i)
     return tuple(out)
 
@@ -639,6 +671,13 @@ def count_graph(model: onnx.ModelProto, shapes: dict, name: str = "model", batch
             unknown_ops.append(op)
             rows.append(NodeCount(label, op, node.op_type, "other", 0, 0, 0, 0, None, 0,
                                   unknown=True))
+            continue
+        if node.output and all(g.is_const(o) for o in node.output if o):
+            # computed from constants only (a weight's DequantizeLinear, an exporter's
+            # Concat of LSTM gate weights): done once at load time, no work per inference;
+            # the weights count as parameters where they are used
+            rows.append(NodeCount(label, op, _CANONICAL.get(node.op_type, node.op_type),
+                                  "const", 0, 0, 0, 0, None, 0))
             continue
         try:
             cost = handler(ctx)

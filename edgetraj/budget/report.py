@@ -1,0 +1,124 @@
+"""`edgetraj budget` as a library call: count, judge, and format (the CLI only prints)."""
+
+from __future__ import annotations
+
+import os
+
+from edgetraj.budget.counter import CONVENTION, count_model
+from edgetraj.budget.devices import DEFAULT_DEVICE, load_device
+from edgetraj.budget.load import DEFAULT_MAX_BYTES
+from edgetraj.budget.verdict import combine, verdict
+
+
+def budget(model: str | os.PathLike, device: str = DEFAULT_DEVICE, fps: float = 10.0,
+           batch: int = 1, dims: dict[str, int] | None = None, allow_unknown: bool = False,
+           max_bytes: int = DEFAULT_MAX_BYTES, streaming: tuple | None = None,
+           per_layer: bool = False) -> dict:
+    """The whole report. Top-level keys are the window model's verdict; with `streaming`
+    (encoder, temporal) a `streaming` key holds the per-frame verdict (one encoder call +
+    one temporal step), which then decides `decided_by`/`within_budget_overall`."""
+    dev = load_device(device)
+    kw = dict(batch=batch, dims=dims, allow_unknown=allow_unknown, max_bytes=max_bytes)
+    count = count_model(model, **kw)
+    out = verdict(count, dev, fps, per_layer)
+    out["decided_by"] = "window"
+    out["within_budget_overall"] = out["within_budget"]
+    if streaming:
+        enc = count_model(streaming[0], **kw)
+        tmp = count_model(streaming[1], **kw)
+        frame = verdict(combine([enc, tmp], "per-frame (encoder + temporal step)"), dev, fps,
+                        per_layer)
+        frame["encoder"] = verdict(enc, dev, fps)
+        frame["temporal"] = verdict(tmp, dev, fps)
+        out["streaming"] = frame
+        out["decided_by"] = "streaming"
+        out["within_budget_overall"] = frame["within_budget"]
+    return out
+
+
+def _n(x) -> str:
+    return f"{x:,}"
+
+
+def _mb(x) -> str:
+    return f"{x:,} B ({x / 2**20:.2f} MiB)"
+
+
+def _ms(s) -> str:
+    return f"{s * 1e3:.4g} ms"
+
+
+def _block(r: dict, title: str) -> list[str]:
+    dev = r["device_profile"]
+    cov = r["int8_coverage"] * 100
+    kinds = " · ".join(f"{k} {_n(v)}" for k, v in r["macs_by_kind"].items()) or "none"
+    wby = ", ".join(f"{k} {_n(v)}" for k, v in r["weight_bytes_by_dtype"].items())
+    lines = [
+        f"{title}: {r['model']}  (batch {r['batch']}, opset {r['opset']})",
+        f"  core MACs          {_n(r['total_macs'])}  (int8 {_n(r['int8_macs'])} = {cov:.1f} %,"
+        f" fp32 {_n(r['fp32_macs'])}, other {_n(r['other_macs'])})",
+        f"    by kind          {kinds}",
+        f"  elementwise ops    {_n(r['elementwise_ops'])}",
+        f"  ops (2*MACs + ew)  {_n(r['total_ops'])}",
+        f"  params             {_n(r['params'])}",
+        f"  weights            {_mb(r['weight_bytes'])}  [{wby}]",
+        f"  peak activations   {_mb(r['peak_activation_bytes'])}  (at {r['peak_at']})",
+    ]
+    if r["unknown_ops"]:
+        lines.append(f"  UNKNOWN OPS, NOT COUNTED: {', '.join(sorted(set(r['unknown_ops'])))}"
+                     " -- every figure below is a lower bound")
+    if dev["peak_int8_tops"] > 0:
+        lines.append(f"  on accelerator     {_n(r['accelerator_macs'])} MACs, "
+                     f"{_n(r['accelerator_ops'])} ops at {dev['peak_int8_tops']:g} TOPS x "
+                     f"{dev['utilisation']:g} -> {_ms(r['accelerator_time_s'])}")
+    fb = ", ".join(f"{k} {_n(v)}" for k, v in list(r["fallback_ops_by_op"].items())[:6])
+    lines += [
+        f"  on host CPU        {_n(r['fallback_ops'])} ops ({fb or 'none'}) at "
+        f"{dev['host_cpu_gops']:g}/{dev['host_cpu_gops_int8']:g} GOPS fp32/int8 -> "
+        f"{_ms(r['host_cpu_time_s'])}",
+        f"  time / inference   {_ms(r['time_per_inference_s'])}  (frame budget "
+        f"{_ms(r['frame_budget_s'])} at {r['fps']:g} fps, headroom {r['headroom'] * 100:.1f} %,"
+        f" max {r['max_fps'] or float('inf'):.4g} fps)",
+        f"  required TOPS      {r['required_tops']:.4g} at {r['fps']:g} fps (device effective "
+        f"{r['device_effective_tops']:.4g})",
+        f"  weights / flash    {_n(r['weight_bytes'])} / {_n(r['flash_bytes'])} B",
+        f"  activations / SRAM {_n(r['peak_activation_bytes'])} / {_n(r['sram_bytes'])} B",
+        "  verdict            " + ("WITHIN BUDGET" if r["within_budget"] else
+                                   "OVER BUDGET: " + "; ".join(r["over_budget"])),
+    ]
+    return lines
+
+
+def _table(layers: list[dict]) -> list[str]:
+    head = (f"  {'#':>4} {'node':<40} {'op':<22} {'prec':<5} {'where':<11} {'MACs':>14} "
+            f"{'elementwise':>12} {'params':>10} {'out bytes':>11} {'time ms':>9}  out shape")
+    lines = [head]
+    for i, row in enumerate(layers):
+        name = row["name"] if len(row["name"]) <= 40 else "…" + row["name"][-39:]
+        op = row["op_type"] + (" UNKNOWN" if row["unknown"] else "")
+        lines.append(
+            f"  {i:>4} {name:<40} {op[-22:]:<22} {row['precision']:<5} {row['where']:<11} "
+            f"{row['macs']:>14,} {row['elementwise']:>12,} {row['params']:>10,} "
+            f"{row['output_bytes']:>11,} {row['time_s'] * 1e3:>9.4f}  "
+            f"{'x'.join(map(str, row['output_shape'])) if row['output_shape'] else '?'}")
+    return lines
+
+
+def format_report(r: dict) -> str:
+    dev = r["device_profile"]
+    lines = [f"convention: {CONVENTION}",
+             f"device: {dev['name']}: {dev['description']} ({dev['source']})", ""]
+    lines += _block(r, "window model")
+    if "layers" in r:
+        lines += _table(r["layers"])
+    if "streaming" in r:
+        s = r["streaming"]
+        lines.append("")
+        lines += _block(s["encoder"], "streaming encoder (one frame)")
+        lines += _block(s["temporal"], "streaming temporal (one step)")
+        lines += _block(s, "streaming per frame")
+        if "layers" in s:
+            lines += _table(s["layers"])
+        lines.append(f"decided by the streaming per-frame cost: "
+                     f"{'WITHIN BUDGET' if s['within_budget'] else 'OVER BUDGET'}")
+    return "\n".join(lines)
