@@ -97,6 +97,54 @@ def bench(models, threads, warmup, runs, batch, streaming, torch_run, openvino, 
         click.echo(format_markdown(r) if markdown else format_table(r))
 
 
+@cli.command("budget")
+@click.argument("model", type=click.Path())
+@click.option("--device", default="generic-npu-1tops", show_default=True,
+              help="Shipped device name (ethos-u55-256, ethos-u65-512, k210-kpu, rpi4-cpu, "
+                   "generic-npu-1tops) or a device .toml file.")
+@click.option("--fps", type=float, default=10.0, show_default=True, help="Frame rate to meet.")
+@click.option("--batch", type=int, default=1, show_default=True,
+              help="Size given to the model's symbolic batch dimension.")
+@click.option("--dim", "dims", multiple=True, metavar="NAME=N",
+              help="Size of another symbolic input dimension (repeatable).")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+@click.option("--per-layer", is_flag=True, help="Add a table with one row per node.")
+@click.option("--streaming", nargs=2, type=click.Path(), default=None,
+              metavar="ENCODER TEMPORAL", help="Also cost one frame of the streaming pair.")
+@click.option("--allow-unknown", is_flag=True,
+              help="Count ops without a handler as unknown (with a warning) instead of failing.")
+@click.option("--max-bytes", type=int, default=2 * 1024**3, show_default=True,
+              help="Refuse model files larger than this.")
+def budget_cmd(model, device, fps, batch, dims, as_json, per_layer, streaming, allow_unknown,
+               max_bytes):
+    """Count MACs/ops of an ONNX model and judge it against a device at a frame rate.
+
+    Exit 0 within budget, 1 over budget (the message says which limit), 2 bad input."""
+    import warnings
+
+    from edgetraj.budget import budget, format_report
+
+    parsed = {}
+    for d in dims:
+        name, _, value = d.partition("=")
+        if not name or not value.isdigit() or int(value) < 1:
+            raise EdgetrajError(f"--dim {d!r}: expected NAME=N with N a positive integer")
+        parsed[name] = int(value)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # unknown ops are reported below, loudly, once
+        r = budget(model, device, fps, batch, parsed, allow_unknown, max_bytes, streaming,
+                   per_layer)
+    unknown = sorted(set(r["unknown_ops"] + r.get("streaming", {}).get("unknown_ops", [])))
+    if unknown:
+        click.echo(f"edgetraj: WARNING: operators without a counting handler were NOT counted: "
+                   f"{', '.join(unknown)}; the figures are lower bounds", err=True)
+    click.echo(json.dumps(r, indent=2) if as_json else format_report(r))
+    if not r["within_budget_overall"]:
+        part = r["streaming"] if r["decided_by"] == "streaming" else r
+        raise EdgetrajError(f"{model}: over budget on {r['device']} at {fps:g} fps "
+                            f"({r['decided_by']}): {'; '.join(part['over_budget'])}", exit_code=1)
+
+
 @cli.command()
 @click.option("--run", "run", required=True, type=click.Path(), help="Run folder from train.")
 @click.option("--out", default="export", show_default=True, type=click.Path())
