@@ -1,0 +1,455 @@
+"""The budgeter on small hand-built ONNX graphs: counting rules, unknown ops, shapes, peak
+memory, unsafe files, devices, the verdict and the CLI. (Exported-model oracles, ResNet-18
+and our CNN-LSTM, are in test_budget_models.py.)"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+from click.testing import CliRunner
+from onnx import TensorProto, helper, numpy_helper
+
+from edgetraj.budget import (
+    HANDLERS,
+    combine,
+    count_model,
+    load_device,
+    shipped_devices,
+    verdict,
+)
+from edgetraj.cli import cli
+from edgetraj.errors import EdgetrajError
+
+F = TensorProto.FLOAT
+
+
+def _save(path: Path, nodes, inputs, outputs, inits=(), opset=17, domains=()) -> Path:
+    graph = helper.make_graph(nodes, "g", inputs, outputs, list(inits))
+    ops = [helper.make_opsetid("", opset)] + [helper.make_opsetid(d, 1) for d in domains]
+    model = helper.make_model(graph, opset_imports=ops)
+    model.ir_version = 8
+    onnx.save(model, str(path))
+    return path
+
+
+def _w(name, *shape, seed=0):
+    return numpy_helper.from_array(
+        np.random.default_rng(seed).standard_normal(shape).astype(np.float32), name)
+
+
+def conv_model(path: Path, batch="N", hw=16, cin=3, cout=8, k=3, stride=1, groups=1) -> Path:
+    x = helper.make_tensor_value_info("x", F, [batch, cin, hw, hw])
+    y = helper.make_tensor_value_info("y", F, None)
+    nodes = [helper.make_node("Conv", ["x", "w", "b"], ["c"], name="conv", pads=[1] * 4,
+                              strides=[stride] * 2, group=groups),
+             helper.make_node("Relu", ["c"], ["y"], name="relu")]
+    return _save(path, nodes, [x], [y], [_w("w", cout, cin // groups, k, k), _w("b", cout)])
+
+
+# --- counting rules -------------------------------------------------------------------------
+
+def test_conv_formula_bias_activation_and_params(tmp_path):
+    c = count_model(conv_model(tmp_path / "m.onnx", hw=16, cin=4, cout=8, stride=2))
+    out = 8 * 8 * 8  # Cout * Hout * Wout
+    assert c.total_macs == out * 4 * 3 * 3
+    assert c.elementwise_ops == out + out  # bias add + ReLU, 1 per output each
+    assert c.total_ops == 2 * c.total_macs + c.elementwise_ops
+    assert c.params == 8 * 4 * 9 + 8
+    assert c.weight_bytes == 4 * c.params
+    g = count_model(conv_model(tmp_path / "g.onnx", hw=16, cin=8, cout=8, groups=4))
+    assert g.total_macs == 8 * 16 * 16 * (8 // 4) * 9  # Cin/groups
+
+
+def test_matmul_gemm_and_pool_rules(tmp_path):
+    x = helper.make_tensor_value_info("x", F, [1, 6, 10, 10])
+    y = helper.make_tensor_value_info("y", F, None)
+    nodes = [helper.make_node("MaxPool", ["x"], ["p"], kernel_shape=[2, 2], strides=[2, 2]),
+             helper.make_node("Flatten", ["p"], ["f"]),
+             helper.make_node("Gemm", ["f", "w", "b"], ["g"], transB=1),
+             helper.make_node("Reshape", ["g", "shape"], ["r"]),
+             helper.make_node("MatMul", ["r", "w2"], ["y"])]
+    inits = [_w("w", 12, 150), _w("b", 12),
+             numpy_helper.from_array(np.array([1, 3, 4], np.int64), "shape"), _w("w2", 4, 5)]
+    c = count_model(_save(tmp_path / "m.onnx", nodes, [x], [y], inits))
+    assert c.macs_by_kind == {"matmul": 150 * 12 + 3 * 4 * 5}
+    assert c.elementwise_ops == 600 + 12  # pooling 1/input element, bias 1/output
+    assert c.params == 12 * 150 + 12 + 4 * 5  # the int64 shape is not a parameter
+
+
+def test_every_handler_is_small_and_registered():
+    for op in ("Conv", "QLinearConv", "ConvInteger", "Gemm", "QGemm", "MatMul",
+               "QLinearMatMul", "MatMulInteger", "DynamicQuantizeMatMul", "LSTM",
+               "DynamicQuantizeLSTM", "GRU", "FusedConv", "QLinearAdd",
+               "QLinearGlobalAveragePool", "QuantizeLinear", "DequantizeLinear"):
+        assert callable(HANDLERS[op]), op
+
+
+# --- unknown ops: an error that names them, or a loud unknown row -------------------------------
+
+def _custom_op_model(path):
+    x = helper.make_tensor_value_info("x", F, [1, 4])
+    y = helper.make_tensor_value_info("y", F, None)
+    nodes = [helper.make_node("Relu", ["x"], ["r"]),
+             helper.make_node("Frobnicate", ["r"], ["y"], name="frob", domain="acme.ops")]
+    return _save(path, nodes, [x], [y], domains=["acme.ops"])
+
+
+def test_unknown_op_is_an_error_naming_it(tmp_path):
+    path = _custom_op_model(tmp_path / "m.onnx")
+    with pytest.raises(EdgetrajError, match=r"'frob'.*acme\.ops\.Frobnicate.*--allow-unknown"):
+        count_model(path)
+    with pytest.warns(UserWarning, match="UNKNOWN OP, NOT COUNTED.*Frobnicate"):
+        c = count_model(path, allow_unknown=True)
+    assert c.unknown_ops == ["acme.ops.Frobnicate"]
+    row = [n for n in c.nodes if n.unknown]
+    assert [r.name for r in row] == ["frob"]
+    r = CliRunner().invoke(cli, ["budget", str(path)])
+    assert r.exit_code == 2 and "Frobnicate" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(cli, ["budget", str(path), "--allow-unknown", "--json"])
+    assert r.exit_code == 0, r.output
+    assert "WARNING" in r.stderr and "Frobnicate" in r.stderr
+    data = json.loads(r.stdout)
+    assert data["unknown_ops"] == ["acme.ops.Frobnicate"] and data["complete"] is False
+
+
+def test_control_flow_is_not_silently_zero(tmp_path):
+    body = helper.make_graph(
+        [helper.make_node("Identity", ["c_in"], ["c_out"])], "body",
+        [helper.make_tensor_value_info("i", TensorProto.INT64, []),
+         helper.make_tensor_value_info("c_in", TensorProto.BOOL, [])],
+        [helper.make_tensor_value_info("c_out", TensorProto.BOOL, [])])
+    x = helper.make_tensor_value_info("n", TensorProto.INT64, [])
+    c = helper.make_tensor_value_info("cond", TensorProto.BOOL, [])
+    path = _save(tmp_path / "loop.onnx", [helper.make_node("Loop", ["n", "cond"], [],
+                                                           body=body, name="loop")],
+                 [x, c], [])
+    with pytest.raises(EdgetrajError, match="Loop.*control flow"):
+        count_model(path)
+
+
+# --- shapes: symbolic batch, other symbolic dims ---------------------------------------------
+
+def test_symbolic_batch_and_named_dims(tmp_path):
+    path = conv_model(tmp_path / "m.onnx", batch="batch")
+    one = count_model(path).total_macs
+    assert count_model(path, batch=4).total_macs == 4 * one
+    x = helper.make_tensor_value_info("x", F, ["batch", "seq", 8])
+    y = helper.make_tensor_value_info("y", F, None)
+    seq = _save(tmp_path / "seq.onnx", [helper.make_node("MatMul", ["x", "w"], ["y"])], [x],
+                [y], [_w("w", 8, 3)])
+    with pytest.raises(EdgetrajError, match="seq.*--dim seq=N"):
+        count_model(seq)
+    assert count_model(seq, dims={"seq": 7}).total_macs == 7 * 8 * 3
+    r = CliRunner().invoke(cli, ["budget", str(seq), "--dim", "seq=7", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["total_macs"] == 7 * 8 * 3
+    r = CliRunner().invoke(cli, ["budget", str(seq), "--dim", "seq=x"])
+    assert r.exit_code == 2 and "--dim" in r.output
+
+
+def test_contrib_op_shapes_are_inferred(tmp_path):
+    """onnx knows nothing of com.microsoft ops: the counter's own rules give the shapes."""
+    x = helper.make_tensor_value_info("x", F, [1, 4, 8, 8])
+    y = helper.make_tensor_value_info("y", F, None)
+    nodes = [helper.make_node("FusedConv", ["x", "w", "b"], ["c"], domain="com.microsoft",
+                              activation="Relu", pads=[1] * 4, kernel_shape=[3, 3]),
+             helper.make_node("FusedConv", ["c", "w2"], ["y"], domain="com.microsoft",
+                              strides=[2, 2], kernel_shape=[1, 1])]
+    path = _save(tmp_path / "m.onnx", nodes, [x], [y], [_w("w", 6, 4, 3, 3), _w("b", 6),
+                                                         _w("w2", 5, 6, 1, 1)],
+                 domains=["com.microsoft"])
+    c = count_model(path)
+    assert c.total_macs == 6 * 64 * 4 * 9 + 5 * 16 * 6
+    assert c.nodes[1].output_shape == [1, 5, 4, 4]
+
+
+# --- peak activation memory over tensor lifetimes ----------------------------------------------
+
+def test_peak_activation_by_hand(tmp_path):
+    """x -> a=Relu(x) -> b=Relu(a) -> c=Add(a, b) -> y=Reshape(c): 1000 floats each.
+    Step 0 holds x, a; step 1 a, b; step 2 a, b, c = 12,000 bytes; the Reshape is a view."""
+    x = helper.make_tensor_value_info("x", F, [1, 1000])
+    y = helper.make_tensor_value_info("y", F, None)
+    nodes = [helper.make_node("Relu", ["x"], ["a"], name="r1"),
+             helper.make_node("Relu", ["a"], ["b"], name="r2"),
+             helper.make_node("Add", ["a", "b"], ["c"], name="add"),
+             helper.make_node("Reshape", ["c", "s"], ["y"], name="view")]
+    s = numpy_helper.from_array(np.array([10, 100], np.int64), "s")
+    c = count_model(_save(tmp_path / "m.onnx", nodes, [x], [y], [s]))
+    assert c.peak_activation_bytes == 12_000
+    assert c.peak_at == "add"
+    assert c.elementwise_ops == 3000 and c.params == 0
+
+
+# --- unsafe or wrong files ---------------------------------------------------------------------
+
+def _external_model(tmp_path: Path, location: str, length: int = 4 * 64) -> Path:
+    x = helper.make_tensor_value_info("x", F, [1, 64])
+    y = helper.make_tensor_value_info("y", F, None)
+    w = TensorProto(name="w", data_type=F, dims=[64, 64])
+    w.data_location = TensorProto.EXTERNAL
+    for k, v in (("location", location), ("offset", "0"), ("length", str(4 * 64 * 64))):
+        entry = w.external_data.add()
+        entry.key, entry.value = k, v
+    path = tmp_path / "models" / "m.onnx"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return _save(path, [helper.make_node("MatMul", ["x", "w"], ["y"])], [x], [y], [w])
+
+
+def test_external_data_inside_folder_is_counted_without_reading_it(tmp_path):
+    path = _external_model(tmp_path, "weights.bin")
+    (path.parent / "weights.bin").write_bytes(b"\0" * (4 * 64 * 64))
+    c = count_model(path)
+    assert c.total_macs == 64 * 64 and c.params == 64 * 64
+
+
+@pytest.mark.parametrize("location, message", [
+    ("../secret.bin", "outside the model's folder"),
+    ("sub/../../secret.bin", "outside the model's folder"),
+    ("/etc/passwd", "absolute"),
+    ("missing.bin", "missing"),
+])
+def test_external_data_traversal_is_refused(tmp_path, location, message):
+    (tmp_path / "secret.bin").write_bytes(b"\0" * (4 * 64 * 64))
+    path = _external_model(tmp_path, location)
+    with pytest.raises(EdgetrajError, match=message):
+        count_model(path)
+    r = CliRunner().invoke(cli, ["budget", str(path)])
+    assert r.exit_code == 2 and message in r.output and "Traceback" not in r.output
+
+
+def test_external_data_symlink_out_of_folder_and_short_file(tmp_path):
+    (tmp_path / "secret.bin").write_bytes(b"\0" * (4 * 64 * 64))
+    path = _external_model(tmp_path, "link.bin")
+    os.symlink(tmp_path / "secret.bin", path.parent / "link.bin")
+    with pytest.raises(EdgetrajError, match="outside the model's folder"):
+        count_model(path)
+    path = _external_model(tmp_path / "b", "short.bin")
+    (path.parent / "short.bin").write_bytes(b"\0" * 100)
+    with pytest.raises(EdgetrajError, match="beyond the end"):
+        count_model(path)
+
+
+def test_non_onnx_files_are_refused_in_one_line(tmp_path):
+    good = conv_model(tmp_path / "good.onnx").read_bytes()
+    cases = {
+        "text.onnx": (b"this is not a model\n", "text file"),
+        "pickle.onnx": (pickle.dumps({"weights": [1, 2, 3]}), "pickle"),
+        "zip.onnx": (b"PK\x03\x04" + b"\0" * 40, "zip"),
+        "empty.onnx": (b"", "empty"),
+        "truncated.onnx": (good[: len(good) // 2], "not an ONNX model"),
+    }
+    for name, (data, words) in cases.items():
+        p = tmp_path / name
+        p.write_bytes(data)
+        with pytest.raises(EdgetrajError, match=words):
+            count_model(p)
+        r = CliRunner().invoke(cli, ["budget", str(p)])
+        assert r.exit_code == 2, name
+        assert len(r.output.strip().splitlines()) == 1 and name in r.output, r.output
+    with pytest.raises(EdgetrajError, match="no such file"):
+        count_model(tmp_path / "absent.onnx")
+
+
+def test_size_bound_is_checked_before_reading(tmp_path):
+    path = conv_model(tmp_path / "m.onnx")
+    with pytest.raises(EdgetrajError, match="--max-bytes"):
+        count_model(path, max_bytes=100)
+    r = CliRunner().invoke(cli, ["budget", str(path), "--max-bytes", "100"])
+    assert r.exit_code == 2 and "--max-bytes" in r.output
+
+
+# --- devices ---------------------------------------------------------------------------------
+
+def test_shipped_devices_load_and_cite_sources():
+    names = shipped_devices()
+    for want in ("generic-npu-1tops", "ethos-u55-256", "ethos-u65-512", "k210-kpu",
+                 "rpi4-cpu"):
+        assert want in names
+    for name in names:
+        dev = load_device(name)
+        text = Path(dev.source).read_text()
+        assert "Source" in text or "source" in text, name
+        assert dev.sram_bytes > 0 and dev.flash_bytes > 0 and dev.cpu_gops > 0
+    u55, u65 = load_device("ethos-u55-256"), load_device("ethos-u65-512")
+    assert u55.peak_int8_tops == pytest.approx(256 * 2 * 400e6 / 1e12)
+    assert u65.peak_int8_tops == pytest.approx(512 * 2 * 1e9 / 1e12)
+    assert "LSTM" not in u55.supported_ops and "LSTM" not in u65.supported_ops
+    assert not load_device("rpi4-cpu").has_accelerator
+    assert load_device("k210-kpu").conv_kernel_sizes == (1, 3)
+
+
+def _device_file(tmp_path, **over) -> Path:
+    fields = {"peak_int8_tops": "1.0", "utilisation": "0.5", "sram_bytes": "1000000",
+              "flash_bytes": "1000000", "gops": "1.0"} | over
+    text = f"""name = "mine"
+[accelerator]
+peak_int8_tops = {fields['peak_int8_tops']}
+utilisation = {fields['utilisation']}
+precisions = ["int8"]
+supported_ops = ["Conv"]
+[host_cpu]
+gops = {fields['gops']}
+[memory]
+sram_bytes = {fields['sram_bytes']}
+flash_bytes = {fields['flash_bytes']}
+"""
+    p = tmp_path / "mine.toml"
+    p.write_text(text)
+    return p
+
+
+def test_user_device_file_and_bad_fields(tmp_path):
+    assert load_device(_device_file(tmp_path)).name == "mine"
+    with pytest.raises(EdgetrajError, match=r"\[accelerator\] utilisation: must be at most 1"):
+        load_device(_device_file(tmp_path, utilisation="1.5"))
+    with pytest.raises(EdgetrajError, match=r"\[memory\] sram_bytes: must be int"):
+        load_device(_device_file(tmp_path, sram_bytes='"lots"'))
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = [")
+    with pytest.raises(EdgetrajError, match="not valid TOML"):
+        load_device(bad)
+    with pytest.raises(EdgetrajError, match="unknown device 'nope'.*ethos-u55-256"):
+        load_device("nope")
+
+
+# --- the verdict --------------------------------------------------------------------------
+
+def _qdq_conv_lstm(tmp_path) -> Path:
+    """uint8 x -> DQ -> Conv (int8 weights via DQ) -> Q -> DQ -> reshape -> LSTM (fp32)."""
+    x = helper.make_tensor_value_info("x", TensorProto.UINT8, [1, 3, 8, 8])
+    y = helper.make_tensor_value_info("y", F, None)
+    s = numpy_helper.from_array(np.array(0.02, np.float32), "s")
+    zp = numpy_helper.from_array(np.array(128, np.uint8), "zp")
+    wq = numpy_helper.from_array(np.ones((4, 3, 3, 3), np.int8), "wq")
+    wzp = numpy_helper.from_array(np.array(0, np.int8), "wzp")
+    shape = numpy_helper.from_array(np.array([1, 1, 4 * 64], np.int64), "shape")
+    h = 8
+    nodes = [
+        helper.make_node("DequantizeLinear", ["x", "s", "zp"], ["xf"]),
+        helper.make_node("DequantizeLinear", ["wq", "s", "wzp"], ["wf"]),
+        helper.make_node("Conv", ["xf", "wf"], ["c"], pads=[1] * 4, name="conv"),
+        helper.make_node("QuantizeLinear", ["c", "s", "zp"], ["cq"]),
+        helper.make_node("DequantizeLinear", ["cq", "s", "zp"], ["cf"]),
+        helper.make_node("Reshape", ["cf", "shape"], ["seq"]),
+        helper.make_node("LSTM", ["seq", "W", "R", "B"], ["y"], hidden_size=h, name="lstm"),
+    ]
+    inits = [s, zp, wq, wzp, shape, _w("W", 1, 4 * h, 256), _w("R", 1, 4 * h, h),
+             _w("B", 1, 8 * h)]
+    return _save(tmp_path / "qdq.onnx", nodes, [x], [y], inits)
+
+
+CONV_MACS = 4 * 64 * 3 * 9
+LSTM_MACS = 4 * 8 * (256 + 8)
+
+
+def test_qdq_precision_and_lstm_fallback_on_ethos(tmp_path):
+    c = count_model(_qdq_conv_lstm(tmp_path))
+    assert c.macs_by_precision == {"int8": CONV_MACS, "fp32": LSTM_MACS, "other": 0}
+    assert c.int8_coverage == pytest.approx(CONV_MACS / (CONV_MACS + LSTM_MACS))
+    assert c.params == 4 * 3 * 9 + 4 * 8 * 256 + 4 * 8 * 8 + 8 * 8
+    dev = load_device("ethos-u55-256")
+    v = verdict(c, dev, fps=10)
+    conv_ops = 2 * CONV_MACS  # no bias, no activation
+    lstm = next(n for n in c.nodes if n.kind == "lstm")
+    assert v["accelerator_macs"] == CONV_MACS and v["fallback_macs"] == LSTM_MACS
+    assert "LSTM (fp32)" in v["fallback_ops_by_op"]
+    cpu_ops = v["fallback_ops"]
+    assert cpu_ops >= lstm.ops
+    acc_ops = v["accelerator_ops"]
+    assert acc_ops >= conv_ops
+    want = acc_ops / (0.2048e12 * 0.5) + sum(
+        n.ops / ((dev.cpu_gops_int8 if n.precision == "int8" else dev.cpu_gops) * 1e9)
+        for n in c.nodes if n.ops and not (n.canonical in dev.supported_ops
+                                           and n.precision in dev.precisions))
+    assert v["time_per_inference_s"] == pytest.approx(want)
+    assert v["required_tops"] == pytest.approx(c.total_ops * 10 / 1e12)
+    assert v["within_budget"] and v["headroom"] > 0.99
+    # a generic NPU that runs LSTM in int8 only still sends this fp32 LSTM to the host
+    g = verdict(c, load_device("generic-npu-1tops"), fps=10)
+    assert g["fallback_macs"] == LSTM_MACS
+
+
+def test_over_budget_names_each_limit(tmp_path):
+    c = count_model(conv_model(tmp_path / "m.onnx", hw=64, cin=16, cout=32))
+    small = load_device(_device_file(tmp_path, sram_bytes="1000", flash_bytes="100",
+                                     peak_int8_tops="0.000001"))
+    v = verdict(c, small, fps=30)
+    assert not v["within_budget"]
+    text = " ".join(v["over_budget"])
+    assert "time" in text and "flash" in text and "sram" in text
+    assert v["headroom"] < 0
+    ok = verdict(c, load_device(_device_file(tmp_path / "..", sram_bytes="10000000",
+                                             flash_bytes="10000000")), fps=1)
+    assert ok["within_budget"] and ok["over_budget"] == []
+
+
+def test_kernel_size_limit_sends_conv_to_host(tmp_path):
+    k210 = load_device("k210-kpu")
+    c3 = count_model(conv_model(tmp_path / "k3.onnx", k=3))
+    c5 = count_model(conv_model(tmp_path / "k5.onnx", k=5))
+    for c in (c3, c5):  # FP32 convs never run on an int8 KPU
+        assert verdict(c, k210)["accelerator_macs"] == 0
+    q = count_model(_qdq_conv_lstm(tmp_path))
+    assert verdict(q, k210)["accelerator_macs"] == CONV_MACS  # int8 3x3: on the KPU
+
+
+def test_combine_for_streaming(tmp_path):
+    a = count_model(conv_model(tmp_path / "a.onnx"))
+    b = count_model(_qdq_conv_lstm(tmp_path))
+    both = combine([a, b], "frame")
+    assert both.total_macs == a.total_macs + b.total_macs
+    assert both.weight_bytes == a.weight_bytes + b.weight_bytes
+    assert both.peak_activation_bytes == max(a.peak_activation_bytes, b.peak_activation_bytes)
+
+
+# --- the CLI -------------------------------------------------------------------------------
+
+def test_cli_json_keys_exit_codes_per_layer_and_streaming(tmp_path):
+    enc = conv_model(tmp_path / "enc.onnx")
+    tmp = _qdq_conv_lstm(tmp_path)
+    run = CliRunner().invoke
+    r = run(cli, ["budget", str(enc), "--json", "--device", "ethos-u55-256", "--fps", "10"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    for key in ("total_macs", "int8_macs", "int8_coverage", "params", "weight_bytes",
+                "peak_activation_bytes", "required_tops", "device", "fps", "within_budget"):
+        assert key in d, key
+    assert d["device"] == "ethos-u55-256" and d["fps"] == 10 and d["within_budget"] is True
+    assert d["total_macs"] == count_model(enc).total_macs
+    r = run(cli, ["budget", str(enc), "--per-layer"])
+    assert r.exit_code == 0 and "conv" in r.stdout and "relu" in r.stdout
+    assert "core MACs" in r.stdout and "convention" in r.stdout
+    r = run(cli, ["budget", str(enc), "--fps", "1e9", "--device", "rpi4-cpu"])
+    assert r.exit_code == 1 and "over budget" in r.output and "time" in r.output
+    r = run(cli, ["budget", str(enc), "--device", "nope"])
+    assert r.exit_code == 2 and "unknown device" in r.output
+    r = run(cli, ["budget", str(enc), "--fps", "0"])
+    assert r.exit_code == 2 and "--fps" in r.output
+    r = run(cli, ["budget", str(enc), "--streaming", str(enc), str(tmp), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    s = d["streaming"]
+    assert s["total_macs"] == count_model(enc).total_macs + count_model(tmp).total_macs
+    assert s["encoder"]["total_macs"] == d["total_macs"]
+    assert d["decided_by"] == "streaming"
+
+
+def test_budget_path_never_imports_torch(tmp_path):
+    path = conv_model(tmp_path / "m.onnx")
+    code = ("import sys; from click.testing import CliRunner; from edgetraj.cli import cli; "
+            f"r = CliRunner().invoke(cli, ['budget', {str(path)!r}, '--json']); "
+            "assert r.exit_code == 0, r.output; "
+            "assert 'torch' not in sys.modules, 'torch imported'; "
+            "assert 'onnxruntime' not in sys.modules, 'onnxruntime imported'")
+    with warnings.catch_warnings():
+        subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
