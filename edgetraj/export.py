@@ -91,6 +91,51 @@ def _torch_export(module, args: tuple, path: Path, input_names: list[str],
         torch.onnx.export(module, args, str(path), dynamo=False, opset_version=OPSET,
                           input_names=input_names, output_names=[output_name],
                           dynamic_axes=dynamic, do_constant_folding=True)
+    import onnx
+
+    model = onnx.load(str(path))
+    if drop_zero_lstm_states(model):
+        onnx.save(model, str(path))
+
+
+def drop_zero_lstm_states(model) -> int:
+    """Remove the all-zero initial h/c the exporter builds for each LSTM (Shape -> Gather ->
+    Concat -> ConstantOfShape -> Slice, per layer, every call): an absent initial state *is*
+    zero in ONNX. Fewer tiny ops matter for the streaming head, whose cost is per-op
+    overhead. Returns the number of LSTM inputs dropped."""
+    from onnx import numpy_helper
+
+    g = model.graph
+    producer = {o: n for n in g.node for o in n.output}
+
+    def is_zeros(name: str) -> bool:
+        n = producer.get(name)
+        while n is not None and n.op_type in ("Slice", "Split", "Squeeze", "Unsqueeze"):
+            n = producer.get(n.input[0])
+        if n is None or n.op_type != "ConstantOfShape":
+            return False
+        value = [a for a in n.attribute if a.name == "value"]
+        return not value or not numpy_helper.to_array(value[0].t).any()
+
+    dropped = 0
+    for n in g.node:
+        if n.op_type == "LSTM":
+            for i in (5, 6):
+                if len(n.input) > i and n.input[i] and is_zeros(n.input[i]):
+                    n.input[i] = ""
+                    dropped += 1
+            while n.input and not n.input[-1]:  # trailing empty optional inputs: not needed
+                n.input.pop()
+    # prune nodes whose outputs nobody uses any more
+    outputs = {o.name for o in g.output}
+    while True:
+        used = {i for m in g.node for i in m.input} | outputs
+        dead = [m for m in g.node if not any(o in used for o in m.output)]
+        if not dead:
+            break
+        for m in dead:
+            g.node.remove(m)
+    return dropped
 
 
 # ---- data ---------------------------------------------------------------------------------
@@ -331,15 +376,6 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
                                             **qargs)
                 finish("temporal.int8.onnx", "temporal", "int8", m)
 
-            # what ORT actually runs
-            opt: dict = {}
-            for name in files:
-                info = quantize.check_optimized_graph(work / name, work / "q" / f"opt.{name}",
-                                                      threads)
-                warn += info.pop("warnings") if files[name]["precision"] == "int8" else []
-                opt[name] = info
-            report["optimized_graph"] = opt
-
             # accuracy gate on the test split
             say(f"accuracy check on {len(test_w)} test windows")
             q8 = make_session(work / "model.int8.onnx", threads)
@@ -373,6 +409,14 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
             report["accuracy"] = {"split": "test", "windows": len(test_w),
                                   "fp32": summary(pred["fp32"].reshape(len(test_w), horizon, 2),
                                                   test_w.target)}
+        # what ORT actually runs (graph optimisation ALL, as deployed)
+        opt: dict = {}
+        for name in files:
+            info = quantize.check_optimized_graph(work / name, work / "q" / f"opt.{name}",
+                                                  threads)
+            warn += info.pop("warnings") if files[name]["precision"] == "int8" else []
+            opt[name] = info
+        report["optimized_graph"] = opt
         report["files"] = files
         report["warnings"] = warn
         report["seconds"] = round(time.perf_counter() - t_start, 2)

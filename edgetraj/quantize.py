@@ -23,6 +23,7 @@ conv should be a fused int8 kernel.
 
 from __future__ import annotations
 
+import logging
 import platform
 from collections import Counter
 from pathlib import Path
@@ -136,9 +137,13 @@ def quantize_model(fp32_path: Path, out_path: Path, inputs: dict[str, np.ndarray
     model = onnx.load(str(qdq))
     if lstm == "dynamic" and any(n.op_type == "LSTM" for n in model.graph.node):
         dyn = work / f"{fp32_path.stem}.dyn.onnx"
-        quantize_dynamic(str(qdq), str(dyn), op_types_to_quantize=["LSTM"],
-                         weight_type=QuantType.QInt8, per_channel=False,
-                         reduce_range=reduce_range)
+        logging.disable(logging.WARNING)  # "check if the model is already quantized": it is,
+        try:                              # on purpose (QDQ convs, now the LSTM on top)
+            quantize_dynamic(str(qdq), str(dyn), op_types_to_quantize=["LSTM"],
+                             weight_type=QuantType.QInt8, per_channel=False,
+                             reduce_range=reduce_range)
+        finally:
+            logging.disable(logging.NOTSET)
         model = onnx.load(str(dyn))
     uint8_input_dq(model)
     onnx.checker.check_model(model)
@@ -252,6 +257,7 @@ def check_optimized_graph(path: Path, optimized_path: Path, threads: int = 2) ->
 
     from edgetraj.runtime.session import make_session
 
+    optimized_path.parent.mkdir(parents=True, exist_ok=True)
     make_session(path, threads=threads, optimized_model_path=optimized_path)
     opt = onnx.load(str(optimized_path))
     producer = {o: n for n in opt.graph.node for o in n.output}

@@ -216,3 +216,32 @@ def test_calibration_frames_of_wrong_size_exit_2(trained_run, tmp_path):
     assert res.exit_code == 2, res.output
     assert "640x480" in res.output and "800x600" in res.output
     assert not (tmp_path / "o").exists()
+
+
+def test_odometry_models_take_a_second_input(synthetic_recording, tmp_path):
+    """model.odometry = true: window and temporal take `odometry` (batch, n, 2) too."""
+    from conftest import tiny_config
+
+    from edgetraj.export import export_run
+    from edgetraj.onnx_metadata import read_metadata
+    from edgetraj.train import train
+
+    run = tmp_path / "run"
+    train([synthetic_recording], run, tiny_config("model.odometry=true", "train.epochs=1"),
+          progress=False, log=lambda m: None)
+    out = tmp_path / "exp"
+    r = export_run(run, out, int8=True, streaming=True, calib_samples=4, lstm="dynamic")
+    assert r["status"] == "ok", r["failure"]
+    assert r["parity"]["torch_vs_fp32_batch3_max_abs_m"] < 1e-4
+    assert r["parity"]["streaming_vs_window_fp32_max_abs_m"] < 1e-5
+    assert r["quantization"]["lstm"]["precision"] == "int8-dynamic"
+    assert "com.microsoft.DynamicQuantizeLSTM" in r["files"]["temporal.int8.onnx"]["nodes"]
+    for name in ("model.int8.onnx", "temporal.fp32.onnx"):
+        s = _session(out / name)
+        assert [i.name for i in s.get_inputs()][1] == "odometry"
+        assert s.get_inputs()[1].shape[1:] == [3, 2]
+        assert read_metadata(out / name)["edgetraj.odometry"] is True
+    assert [i.name for i in _session(out / "encoder.int8.onnx").get_inputs()] == ["frame"]
+    # a later FP32-only export into the same folder removes the stale INT8 files
+    export_run(run, out, int8=False, streaming=False)
+    assert sorted(p.name for p in out.iterdir()) == ["export.json", "model.fp32.onnx"]
