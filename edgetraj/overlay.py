@@ -60,13 +60,16 @@ def _pix(xy, w: int, h: int) -> np.ndarray:
 
 
 def draw_footprints(img: np.ndarray, xy: np.ndarray, colour, frame_w: int, frame_h: int,
-                    label: str | None = None) -> None:
-    """Boxes, centre dots and the path line for future positions (H, 2) in metres."""
+                    label: str | None = None, weight: int = 2) -> None:
+    """Boxes, centre dots and the path line for future positions (H, 2) in metres.
+
+    `weight` is the line width at 800 px; the truth is drawn wider than the prediction on
+    top of it, so where the two agree the blue still shows around the red."""
     import cv2
 
     xy = np.asarray(xy, dtype=np.float64)
     scale = frame_w / IMAGE_WIDTH
-    thick = max(1, round(2 * scale))
+    thick = max(1, round(weight * scale))
     heads = path_headings(xy)
     # The last box filled translucent: the final position is the one a reader looks for.
     last = _pix(box_corners(xy[-1], heads[-1]), frame_w, frame_h)
@@ -82,7 +85,7 @@ def draw_footprints(img: np.ndarray, xy: np.ndarray, colour, frame_w: int, frame
         cv2.circle(img, (int(q[0]), int(q[1])), thick + 2, colour, -1, cv2.LINE_AA)
     if label:
         q = line[-1]
-        cv2.putText(img, label, (int(q[0]) + 8, int(q[1]) - 8), _FONT, 0.5 * max(scale, 0.6),
+        cv2.putText(img, label, (int(q[0]) + 8, int(q[1]) + 48), _FONT, 0.5 * max(scale, 0.6),
                     colour, max(1, thick - 1), cv2.LINE_AA)
 
 
@@ -125,8 +128,8 @@ def compose(frame_bgr: np.ndarray, pred: np.ndarray, truth: np.ndarray | None = 
     cv2.polylines(img, [_pix(box_corners([0.0, 0.0], 0.0), w, h)], True, EGO, 1, cv2.LINE_AA)
     last = f"+{offsets_s[-1]:g} s" if offsets_s is not None else None
     if truth is not None:
-        draw_footprints(img, truth, TRUTH, w, h, None)
-    draw_footprints(img, pred, PREDICTED, w, h, last)
+        draw_footprints(img, truth, TRUTH, w, h, None, weight=5)
+    draw_footprints(img, pred, PREDICTED, w, h, last, weight=2)
     far = [xy for xy in (pred, truth) if xy is not None
            and not _inside(ego_to_pixel(np.asarray(xy, np.float64), w, h), img.shape)]
     if far:  # say so rather than let a path vanish off the edge unnoticed
