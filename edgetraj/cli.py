@@ -180,6 +180,34 @@ def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
 
 
 @cli.command()
+@click.option("--model", type=click.Path(), help="Exported window model, e.g. export/model.int8.onnx.")
+@click.option("--streaming", nargs=2, type=click.Path(), metavar="ENCODER TEMPORAL",
+              help="Use the streaming pair instead of --model (one encoder run per frame).")
+@click.option("--data", required=True, type=click.Path(), help="Recording folder or table.")
+@click.option("--out", default="predictions", show_default=True, type=click.Path(),
+              help="Output folder (predictions.json/.csv, frames/*.png, predictions.mp4).")
+@click.option("--video", is_flag=True, help="Also write predictions.mp4 (truth blue, predicted red).")
+@click.option("--every", type=int, default=10, show_default=True,
+              help="Write a PNG of every N-th predicted frame (0: none).")
+@click.option("--fps", type=float, default=None, help="Video frame rate (default: real time).")
+@click.option("--threads", type=int, default=2, show_default=True)
+@click.option("--overwrite", is_flag=True, help="Replace a non-empty --out folder.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+def predict(model, streaming, data, out, video, every, fps, threads, overwrite, as_json):
+    """Predict the ego's future path on every frame of a recording (torch-free runtime)."""
+    from edgetraj.predict import format_result, predict_recording
+
+    if bool(model) == bool(streaming):
+        raise EdgetrajError("predict: give either --model MODEL.onnx or --streaming ENCODER TEMPORAL")
+    r = predict_recording(model or tuple(streaming), data, out, video=video, every=every,
+                          threads=threads, fps=fps, overwrite=overwrite)
+    if as_json:
+        _echo_json(r)
+    else:
+        click.echo(format_result(r))
+
+
+@cli.command()
 @click.option("--level", type=click.Choice(["1", "2"]), default="1", show_default=True,
               help="1: 1000 frames, light traffic; 2: 5000 frames, dense traffic.")
 @click.option("--out", required=True, type=click.Path(), help="Recording folder to write.")
