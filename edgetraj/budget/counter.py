@@ -255,6 +255,7 @@ class _Graph:
         self.inputs = [i.name for i in g.input if i.name not in self.inits]
         self.outputs = [o.name for o in g.output]
         self._const: dict[str, bool] = {}
+        self._shape: dict[str, bool] = {}
 
     def is_const(self, name: str) -> bool:
         if name in self._const:
@@ -272,6 +273,23 @@ class _Graph:
             else:  # computed from constants only: folded when the model is loaded
                 res = all(self.is_const(i) for i in prod.input if i)
         self._const[name] = res
+        return res
+
+    def is_shape_value(self, name: str) -> bool:
+        """Computed only from constants and Shape/Size of tensors: shape bookkeeping (the
+        runtime knows these values before it runs a kernel), no work per inference."""
+        if name in self._shape:
+            return self._shape[name]
+        prod = self.producer.get(name)
+        if self.is_const(name):
+            res = True
+        elif prod is None or prod.op_type in _RANDOM:
+            res = False
+        elif prod.op_type in ("Shape", "Size"):
+            res = True
+        else:
+            res = all(self.is_shape_value(i) for i in prod.input if i)
+        self._shape[name] = res
         return res
 
 
@@ -672,10 +690,10 @@ def count_graph(model: onnx.ModelProto, shapes: dict, name: str = "model", batch
             rows.append(NodeCount(label, op, node.op_type, "other", 0, 0, 0, 0, None, 0,
                                   unknown=True))
             continue
-        if node.output and all(g.is_const(o) for o in node.output if o):
+        if node.output and all(g.is_shape_value(o) for o in node.output if o):
             # computed from constants only (a weight's DequantizeLinear, an exporter's
-            # Concat of LSTM gate weights): done once at load time, no work per inference;
-            # the weights count as parameters where they are used
+            # Concat of LSTM gate weights) or shape bookkeeping (Shape -> Gather -> Concat):
+            # no work per inference; weights count as parameters where they are used
             rows.append(NodeCount(label, op, _CANONICAL.get(node.op_type, node.op_type),
                                   "const", 0, 0, 0, 0, None, 0))
             continue
