@@ -569,6 +569,8 @@ def environment(cores: list[int], threads: int) -> dict:
         "platform": platform.platform(), "onnxruntime": ort.__version__,
         "numpy": np.__version__, "torch": _version("torch"), "openvino": _version("openvino"),
         "edgetraj": _version("edgetraj"),
+        # other work on the machine shows here: figures under load are noisier and slower
+        "load_average_1m": round(os.getloadavg()[0], 2),
         "thread_env": {k: os.environ[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
                        if k in os.environ},
     }
@@ -600,7 +602,8 @@ def _summary_lines(result: dict) -> list[str]:
         f"onnxruntime {env['onnxruntime']}, torch {env['torch'] or '-'}, openvino "
         f"{env['openvino'] or '-'}; threads {s['threads']} (ORT intra-op {s['threads']}, "
         f"inter-op 1, sequential, opt level ALL, spinning {'on' if s['ort_spinning'] else 'off'})",
-        f"batch {s['batch']}, warm-up {s['warmup']}, runs {s['runs']}; inputs: {s['inputs']}",
+        f"batch {s['batch']}, warm-up {s['warmup']}, runs {s['runs']}; inputs: {s['inputs']}; "
+        f"load average at the end {env.get('load_average_1m', '-')}",
         f"peak RSS {mem['peak_rss_mb']} MB; RSS after warm-up {mem['rss_after_warmup_mb']} MB, "
         f"at end {mem['rss_end_mb']} MB (growth {mem['rss_growth_after_warmup_mb']:+.1f} MB)",
         f"ratios are to {result['reference']}: 'p50 ratio' = p50 / its p50, 'round ratio' = "
