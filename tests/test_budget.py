@@ -172,6 +172,21 @@ def test_contrib_op_shapes_are_inferred(tmp_path):
     assert c.nodes[1].output_shape == [1, 5, 4, 4]
 
 
+def test_onnxruntime_fills_shapes_onnx_cannot_infer(tmp_path):
+    """SkipLayerNormalization (com.microsoft) has no shape rule here: onnxruntime's own
+    inference gives its output shape, so the MatMul after it is still counted exactly."""
+    x = helper.make_tensor_value_info("x", F, [1, 4, 8])
+    y = helper.make_tensor_value_info("y", F, None)
+    nodes = [helper.make_node("SkipLayerNormalization", ["x", "x", "g", "b"], ["s"],
+                              domain="com.microsoft"),
+             helper.make_node("MatMul", ["s", "w"], ["y"])]
+    inits = [_w("g", 8), _w("b", 8), _w("w", 8, 3)]
+    c = count_model(_save(tmp_path / "m.onnx", nodes, [x], [y], inits,
+                          domains=["com.microsoft"]))
+    assert c.total_macs == 4 * 8 * 3
+    assert c.ort_shapes >= 1 and c.summary()["shapes_from_onnxruntime"] == c.ort_shapes
+
+
 # --- peak activation memory over tensor lifetimes ----------------------------------------------
 
 def test_peak_activation_by_hand(tmp_path):

@@ -365,6 +365,19 @@ def test_cnn_lstm_dynamic_quantization_counts_dq_lstm(cnn_lstm):
     assert c.params == count_model(files["fp32"]).params
 
 
+def test_cnn_lstm_ort_optimized_graphs(cnn_lstm, tmp_path):
+    """ORT_ENABLE_ALL rewrites QDQ into com.microsoft QLinearConv/QGemm and the dynamic
+    model's MatMul into DynamicQuantizeMatMul: same MACs, same precisions."""
+    _, files = cnn_lstm
+    qdq = count_model(_ort_optimized(files["qdq"], tmp_path / "qdq_opt.onnx"))
+    dyn = count_model(_ort_optimized(files["dynamic"], tmp_path / "dyn_opt.onnx"))
+    assert "com.microsoft.DynamicQuantizeMatMul" in {n.op_type for n in dyn.nodes}
+    for c in (qdq, dyn):
+        assert c.total_macs == CNN_LSTM_CONV + CNN_LSTM_LSTM + CNN_LSTM_FC
+    assert qdq.macs_by_precision["fp32"] == CNN_LSTM_LSTM
+    assert dyn.int8_coverage == 1.0
+
+
 def test_qoperator_matmul_on_3d_input(tmp_path):
     """Linear on a (B, T, F) input exports as MatMul + Add: QLinearMatMul counts as MatMul,
     the bias behind QLinearAdd is a parameter."""

@@ -32,7 +32,7 @@ import onnx.inliner
 from onnx import TensorProto, helper
 
 from edgetraj.budget.load import DEFAULT_MAX_BYTES, load_model
-from edgetraj.budget.shapes import infer_shapes, tensor_dims
+from edgetraj.budget.shapes import infer_shapes, shapes_from_onnxruntime, tensor_dims
 from edgetraj.errors import EdgetrajError
 
 CONVENTION = (
@@ -121,6 +121,7 @@ class Count:
     unknown_ops: list[str] = field(default_factory=list)
     unknown_size_tensors: int = 0
     opset: int = 0
+    ort_shapes: int = 0  # tensors whose shapes came from onnxruntime, not onnx's inference
 
     @property
     def total_macs(self) -> int:
@@ -170,6 +171,7 @@ class Count:
             "weight_bytes": self.weight_bytes, "weight_bytes_by_dtype": self.weight_bytes_by_dtype,
             "peak_activation_bytes": self.peak_activation_bytes, "peak_at": self.peak_at,
             "unknown_ops": self.unknown_ops, "unknown_size_tensors": self.unknown_size_tensors,
+            "shapes_from_onnxruntime": self.ort_shapes,
         }
 
     def layers(self) -> list[dict]:
@@ -700,9 +702,8 @@ def count_graph(model: onnx.ModelProto, shapes: dict, name: str = "model", batch
         try:
             cost = handler(ctx)
         except ShapeUnknown as e:
-            raise EdgetrajError(
-                f"{name}: node {label!r} ({op}): the shape of tensor {e.args[0]!r} could not "
-                "be inferred; check the input shapes (--batch, --dim)") from None
+            e.args = (e.args[0], label, op)
+            raise
         precision = cost.precision
         if precision is None:
             data_slots = (0, 1) if cost.kind else tuple(
@@ -746,4 +747,21 @@ def count_model(path: str | os.PathLike, batch: int = 1, dims: dict[str, int] | 
     except Exception as e:  # a malformed function body
         raise EdgetrajError(f"{path}: cannot inline its local functions: {e}") from None
     shapes = infer_shapes(path, model, batch, dims)
-    return count_graph(model, shapes, str(Path(path)), batch, allow_unknown)
+    try:
+        return count_graph(model, shapes, str(Path(path)), batch, allow_unknown)
+    except ShapeUnknown:
+        pass
+    # onnx could not infer a shape the count needs: ask onnxruntime (it knows contrib ops)
+    extra = {k: v for k, v in shapes_from_onnxruntime(path, model, batch, dims, max_bytes)
+             .items() if shapes.get(k, (0, None))[1] is None}
+    merged = shapes | extra
+    try:
+        count = count_graph(model, merged, str(Path(path)), batch, allow_unknown)
+    except ShapeUnknown as e:
+        tensor, label, op = e.args
+        raise EdgetrajError(
+            f"{path}: node {label!r} ({op}): the shape of tensor {tensor!r} could not be "
+            "inferred (by onnx or onnxruntime); check the input shapes (--batch, --dim)"
+        ) from None
+    count.ort_shapes = len(extra)
+    return count

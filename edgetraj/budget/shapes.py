@@ -415,3 +415,74 @@ def _apply_rules(model: onnx.ModelProto, shapes: dict) -> bool:
                 shapes[o] = (int(et), [int(v) for v in d])
                 added = True
     return added
+
+
+# --- last resort: onnxruntime's own shape inference (it knows the contrib ops) -------------
+
+_ORT_TYPES = {"float": TensorProto.FLOAT, "double": TensorProto.DOUBLE,
+              "float16": TensorProto.FLOAT16, "bfloat16": TensorProto.BFLOAT16,
+              "uint8": TensorProto.UINT8, "int8": TensorProto.INT8, "int16": TensorProto.INT16,
+              "uint16": TensorProto.UINT16, "int32": TensorProto.INT32,
+              "int64": TensorProto.INT64, "bool": TensorProto.BOOL}
+
+
+def shapes_from_onnxruntime(path, model: onnx.ModelProto, batch: int = 1,
+                            dims: dict[str, int] | None = None,
+                            max_bytes: int = 2 * 1024**3) -> dict:
+    """Shapes of every node output as onnxruntime sees them, for when onnx's inference and
+    the rules above leave a shape the count needs unknown. Builds a session (ORT infers
+    shapes of contrib ops while it loads) and only if some shape is still symbolic runs it
+    once on zero inputs. Needs the weights, so external data (already checked to stay in the
+    model's folder) is read, within `max_bytes` in total. {} when onnxruntime is missing."""
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        return {}
+    from pathlib import Path
+
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    base = Path(path).parent.resolve()
+    total = 0
+    for t in m.graph.initializer:
+        if t.data_location != TensorProto.EXTERNAL:
+            continue
+        info = {e.key: e.value for e in t.external_data}
+        target = (base / info["location"]).resolve()
+        offset = int(info.get("offset", 0))
+        length = int(info["length"]) if "length" in info else target.stat().st_size - offset
+        total += length
+        if total > max_bytes:
+            raise EdgetrajError(f"{path}: external data is more than the {max_bytes}-byte "
+                                "bound (--max-bytes)")
+        with open(target, "rb") as f:
+            f.seek(offset)
+            t.raw_data = f.read(length)
+        del t.external_data[:]
+        t.data_location = TensorProto.DEFAULT
+    init_names = {t.name for t in m.graph.initializer}
+    _fix_inputs(path, m.graph, batch, dims or {}, init_names)
+    have = {o.name for o in m.graph.output}
+    for node in m.graph.node:
+        for o in node.output:
+            if o and o not in have:
+                m.graph.output.append(onnx.ValueInfoProto(name=o))
+                have.add(o)
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    so.log_severity_level = 3
+    try:
+        sess = ort.InferenceSession(m.SerializeToString(), so,
+                                    providers=["CPUExecutionProvider"])
+        outs = sess.get_outputs()
+        if any(not all(isinstance(d, int) for d in (o.shape or [None])) for o in outs):
+            feeds = {}
+            for i in sess.get_inputs():
+                dtype = helper.tensor_dtype_to_np_dtype(_ORT_TYPES[i.type[7:-1]])
+                feeds[i.name] = np.zeros([int(d) for d in i.shape], dtype)
+            values = sess.run(None, feeds)
+            return {o.name: (_ORT_TYPES.get(o.type[7:-1], 0), list(v.shape))
+                    for o, v in zip(outs, values, strict=True) if hasattr(v, "shape")}
+    except Exception:  # ORT cannot load or run it either: the caller reports the gap
+        return {}
+    return {o.name: (_ORT_TYPES.get(o.type[7:-1], 0), [int(d) for d in o.shape]) for o in outs}
