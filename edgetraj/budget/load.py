@@ -2,8 +2,9 @@
 
 The model file is data from anyone, so before anything is parsed:
 - its size is checked against a bound (`max_bytes`) before it is read;
-- obvious non-ONNX files (pickles, zip archives, NumPy files, text) are refused by their
-  first bytes with one line saying what they look like;
+- a file that does not parse as an ONNX model is refused with one line, saying what it looks
+  like from its first bytes (a pickle, a zip archive, NumPy, safetensors, text); pickles are
+  never unpickled, protobuf parsing runs no code;
 - after parsing, the structure is checked (opset, graph, every node input defined before use,
   every graph output produced), which catches truncated files that still parse;
 - external-data locations must stay inside the model's folder (the path-traversal class of
@@ -65,18 +66,17 @@ def load_model(path: str | os.PathLike, max_bytes: int = DEFAULT_MAX_BYTES) -> o
         data = f.read(max_bytes + 1)
     if len(data) > max_bytes:  # grew while we looked
         raise EdgetrajError(f"{path}: more than the {max_bytes}-byte bound (--max-bytes)")
+    # Parsing protobuf runs no code whatever the bytes are; the sniff only explains a failure.
     looks = _sniff(path, data[:64])
-    if looks and looks != "a text file":
-        raise EdgetrajError(f"{path}: not an ONNX model: looks like {looks}")
     try:
         model = onnx.ModelProto.FromString(data)
     except Exception:  # protobuf's DecodeError and friends
-        what = f" (looks like {looks})" if looks else " (truncated or corrupt)"
+        what = f": looks like {looks}" if looks else " (truncated or corrupt)"
         raise EdgetrajError(f"{path}: not an ONNX model{what}") from None
     if not model.HasField("graph") or model.ir_version < 3 or not model.opset_import \
             or not model.graph.node:
-        what = f" (looks like {looks})" if looks else ""
-        raise EdgetrajError(f"{path}: not an ONNX model{what}: no graph, opset or ir_version")
+        what = f": looks like {looks}" if looks else ": no graph, opset or ir_version"
+        raise EdgetrajError(f"{path}: not an ONNX model{what}")
     _check_structure(path, model.graph)
     _check_external_data(path, model)
     return model

@@ -114,7 +114,11 @@ def infer_shapes(path, model: onnx.ModelProto, batch: int = 1,
             inferred = onnx.shape_inference.infer_shapes(light, strict_mode=False,
                                                          data_prop=True)
         except Exception:
-            inferred = onnx.shape_inference.infer_shapes(light, strict_mode=False)
+            try:
+                inferred = onnx.shape_inference.infer_shapes(light, strict_mode=False)
+            except Exception as e:  # a type or rank error in the model itself
+                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                raise EdgetrajError(f"{path}: onnx shape inference failed: {first}") from None
         shapes = _read_shapes(inferred)
         added = _apply_rules(inferred, shapes)
         folded = _fold_shape_values(light, shapes)
