@@ -156,6 +156,16 @@ def test_symbolic_batch_and_named_dims(tmp_path):
     assert r.exit_code == 2 and "--dim" in r.output
 
 
+def test_fixed_batch_is_not_silently_rescaled(tmp_path):
+    """A model exported with its batch fixed (the dynamo exporter does this with a batch-1
+    example) cannot be counted at another batch: an error, not a silent batch-1 count."""
+    path = conv_model(tmp_path / "m.onnx", batch=1)
+    assert count_model(path).total_macs == count_model(
+        conv_model(tmp_path / "d.onnx", batch="N")).total_macs
+    with pytest.raises(EdgetrajError, match="--batch 2.*no symbolic batch"):
+        count_model(path, batch=2)
+
+
 def test_contrib_op_shapes_are_inferred(tmp_path):
     """onnx knows nothing of com.microsoft ops: the counter's own rules give the shapes."""
     x = helper.make_tensor_value_info("x", F, [1, 4, 8, 8])

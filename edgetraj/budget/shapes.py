@@ -54,7 +54,9 @@ def _light_model(model: onnx.ModelProto) -> onnx.ModelProto:
 
 
 def _fix_inputs(path, graph: onnx.GraphProto, batch: int, dims: dict[str, int],
-                init_names: set[str]) -> None:
+                init_names: set[str]) -> bool:
+    """Give every symbolic input dimension a size; True if some input had a free batch."""
+    free_batch = False
     for inp in graph.input:
         if inp.name in init_names or not inp.type.HasField("tensor_type"):
             continue
@@ -69,12 +71,14 @@ def _fix_inputs(path, graph: onnx.GraphProto, batch: int, dims: dict[str, int],
                 value = dims[name]
             elif k == 0:
                 value = batch  # the first free dimension of an input is its batch
+                free_batch = True
             else:
                 raise EdgetrajError(
                     f"{path}: input {inp.name!r} dimension {k} ({name or 'unnamed'}) is "
                     f"symbolic; give it a size with --dim {name or 'NAME'}=N")
             d.Clear()
             d.dim_value = value
+    return free_batch
 
 
 def _read_shapes(model: onnx.ModelProto) -> dict[str, tuple[int, list[int] | None]]:
@@ -108,7 +112,9 @@ def infer_shapes(path, model: onnx.ModelProto, batch: int = 1,
         raise EdgetrajError(f"--batch: must be at least 1, got {batch}")
     light = _light_model(model)
     init_names = {t.name for t in model.graph.initializer}
-    _fix_inputs(path, light.graph, batch, dims or {}, init_names)
+    if not _fix_inputs(path, light.graph, batch, dims or {}, init_names) and batch != 1:
+        raise EdgetrajError(f"--batch {batch}: {path} has no symbolic batch dimension (its "
+                            "batch is fixed at export); count it without --batch")
     for _ in range(20):  # each round resolves at least one com.microsoft op, or stops
         try:
             inferred = onnx.shape_inference.infer_shapes(light, strict_mode=False,
