@@ -97,11 +97,19 @@ def test_heading_round_trips_through_the_reader(busy):
     assert moving.sum() > 100
     # yaw_deg column (CARLA, clockwise) -> reader's heading (right-handed, CCW) agrees with
     # the heading of the motion of the recorded positions
-    from_motion = heading_from_motion(rec.map_xy)
-    d = np.degrees((rec.heading - from_motion + np.pi) % (2 * np.pi) - np.pi)
-    # motion heading is that of the last 0.5 s step (lags half a step on a bend: < 5 deg)
-    assert np.abs(d[moving]).max() < 6.0
-    assert np.median(np.abs(d[moving])) < 0.5
+    def wrap_deg(a):
+        return np.degrees((a + np.pi) % (2 * np.pi) - np.pi)
+
+    xy = rec.map_xy
+    # direction of the motion through each frame (centred: from the frame before to the one
+    # after), against the heading the reader takes from yaw_deg
+    centred = np.arctan2(xy[2:, 1] - xy[:-2, 1], xy[2:, 0] - xy[:-2, 0])
+    d = np.abs(wrap_deg(rec.heading[1:-1] - centred))[moving[1:-1]]
+    assert np.percentile(d, 99) < 2.0 and d.max() < 10.0
+    # the reader's own fallback (heading of the last step into a frame) lags on the bends by
+    # half a step of yaw (~4 deg at 16 deg/s) but agrees on the rest
+    d = np.abs(wrap_deg(rec.heading - heading_from_motion(xy)))[moving]
+    assert np.median(d) < 0.5 and d.max() < 8.0
     # CARLA convention: the ring is driven counter-clockwise (left turns), so the yaw in the
     # file decreases and the gyro reads negative on the bends (a "bend" tag is any yaw rate
     # above 3 deg/s, so lane changes to the right read positive: most, not all)

@@ -21,9 +21,9 @@ NETWORKS_DIR = Path(__file__).resolve().parent / "networks"
 SHIPPED = ("ring",)
 
 # The ring's edges (see networks/generate_ring.py): counter-clockwise and clockwise laps.
-RING_CCW = ("s0", "s1", "s2", "c0", "e0", "c1", "n0", "n1", "n2", "c2", "w0", "c3")
+RING_CCW = ("s0", "s1", "s2", "east", "n0", "n1", "n2", "west")
 RING_CW = tuple("-" + e for e in reversed(RING_CCW))
-RING_BENDS = ("c0", "c1", "c2", "c3")
+RING_BENDS = ("east", "west", "-east", "-west")  # each: 45 m, bend, 60 m, bend, 45 m
 RING_BEND_RADIUS_M = 30.0  # of the centre line; lanes lie 1.6 to 4.8 m off it
 RING_ZEBRAS = ("SZ", "NZ")
 

@@ -127,7 +127,7 @@ def write_demand(info: NetworkInfo, level: Level, seed: int, duration_s: float,
     if info.ego_loop:
         lines += _ring_vehicle_flows(level, end)
         persons += _ring_persons(net, level, end, rng)
-        laps = int(duration_s * 12.0 / 600.0) + 3  # 12 m/s upper bound, lap ~790 m
+        laps = int(duration_s * 12.0 / 700.0) + 3  # 12 m/s upper bound, lap ~790 m
         lines.append(f'    <route id="ego_route" edges="{" ".join(RING_CCW)}" repeat="{laps}"/>')
         persons.append((level.warmup_s, f'    <vehicle id="{EGO_ID}" type="ego_t" '
                         f'route="ego_route" depart="{level.warmup_s:.1f}" departPos="5" '
@@ -155,8 +155,8 @@ def _ring_vehicle_flows(level: Level, end: float) -> list[str]:
         "ss_ccw": ["sd_in"] + _ring_path("s2", "s1", 1, ccw) + ["sd_out"],
         "nn_cw": ["nd_in"] + _ring_path("-n1", "-n2", 1, cw) + ["nd_out"],
         # starting on the ring (the far sides, away from the junctions)
-        "e_ccw": _ring_path("e0", "n1", 1, ccw) + ["nd_out"],
-        "w_cw": _ring_path("-w0", "-s2", 1, cw) + ["sd_out"],
+        "e_ccw": _ring_path("east", "n1", 1, ccw) + ["nd_out"],
+        "w_cw": _ring_path("-west", "-s2", 1, cw) + ["sd_out"],
     }
     per_route = level.vehicles_per_hour / len(routes) / 3600.0
     out = []
@@ -200,7 +200,7 @@ def _ring_persons(net, level: Level, end: float, rng) -> list[tuple[float, str]]
         out.append((t, _person(f"z{k}", t, fr, fpos, to, tpos)))
     # Along the sidewalks (crossing the side roads at their zebras).
     along = [("s0", "s2"), ("s2", "s0"), ("-s0", "-s2"), ("-s2", "-s0"), ("n0", "n2"),
-             ("n2", "n0"), ("-n0", "-n2"), ("-n2", "-n0"), ("e0", "s2"), ("-w0", "-s0"),
+             ("n2", "n0"), ("-n0", "-n2"), ("-n2", "-n0"), ("east", "s2"), ("-west", "-s0"),
              ("sd_in", "s0"), ("n2", "nd_out")]
     for k, t in enumerate(_arrivals(level.walkers_per_hour, end, rng)):
         fr, to = along[rng.integers(len(along))]
@@ -344,7 +344,14 @@ class _LaneDirections:
         self.traci = traci
         self.cache: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
 
+    def curved(self, lane_id: str, pos: float, span_m: float = 5.0) -> bool:
+        """Whether the lane bends (more than 2 deg over +-span_m) at pos."""
+        a = self.heading(lane_id, max(0.0, pos - span_m), math.nan)
+        b = self.heading(lane_id, pos + span_m, math.nan)
+        return abs((b - a + math.pi) % (2 * math.pi) - math.pi) > math.radians(2.0)
+
     def heading(self, lane_id: str, pos: float, sumo_heading: float) -> float:
+        """Lane direction at pos plus SUMO's offset from it, capped (nan: the lane's own)."""
         if not lane_id:
             return sumo_heading
         if lane_id not in self.cache:
@@ -358,6 +365,8 @@ class _LaneDirections:
         j = int(np.clip(np.searchsorted(cum, pos * factor), 1, len(shape) - 1))
         d = shape[j] - shape[j - 1]
         lane_h = math.atan2(d[1], d[0])
+        if math.isnan(sumo_heading):
+            return lane_h
         off = (sumo_heading - lane_h + math.pi) % (2 * math.pi) - math.pi
         return lane_h + max(-self.MAX_OFFSET, min(self.MAX_OFFSET, off))
 
@@ -437,6 +446,7 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
     prev_lane: dict[str, tuple[str, int]] = {}
     lane_changes = bend_lane_changes = 0
     last_change: dict[str, float] = {}
+    bend_change_pos: list[float] = []
     passes: list[dict] = []
     ego_left = False
     for k in range(n_steps):
@@ -454,7 +464,11 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
         cx, cy, heading, s = ego_path.update(front)
         t = traci.simulation.getTime()
         tr["t"][k], tr["x"][k], tr["y"][k], tr["heading"][k], tr["s"][k] = t, cx, cy, heading, s
-        tr["speed_sumo"][k] = traci.vehicle.getSpeed(EGO_ID)
+        tr["speed_sumo"][k] = v_ego = traci.vehicle.getSpeed(EGO_ID)
+        # A car cannot move sideways faster than its speed allows (SUMO's continuous lane
+        # change keeps a fixed lateral speed even while the car slows to a crawl): cap the
+        # ego's lateral speed at LAT_FACTOR x its speed, so its path and body stay aligned.
+        traci.vehicle.setMaxSpeedLat(EGO_ID, max(0.02, LAT_FACTOR * v_ego))
         if k % cfg.steps_per_frame:
             continue
         # ---- a recorded frame: read everything the camera and the tags need
@@ -470,8 +484,11 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
                 if last is not None and last[0] == road and last[1] != lane_idx:
                     lane_changes += 1
                     last_change[vid] = t
-                    if road in cfg.bend_edges:
+                    pos = traci.vehicle.getLanePosition(vid)
+                    lane_id = traci.vehicle.getLaneID(vid)
+                    if road in cfg.bend_edges and lanes.curved(lane_id, pos):
                         bend_lane_changes += 1
+                        bend_change_pos.append((vid, t, road, round(pos, 1)))
                 prev_lane[vid] = (road, lane_idx)
             if vid == EGO_ID:
                 continue
@@ -517,6 +534,7 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
     summary = {
         "teleports": int(teleports), "collisions": int(collisions),
         "lane_changes": int(lane_changes), "lane_changes_on_bends": int(bend_lane_changes),
+        "bend_lane_change_events": bend_change_pos[:50],
         "passes": len(passes),
         "ego_passes": sum(1 for p in passes if EGO_ID in (p["passer"], p["passed"])),
         "pass_events": passes[:200], "ego_left": ego_left,

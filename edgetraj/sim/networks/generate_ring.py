@@ -4,11 +4,18 @@ Run once by hand (`python -m edgetraj.sim.networks.generate_ring`) when the geom
 the XML it writes is shipped with the package and is what `network.build_network` converts.
 A script and not hand-written XML because the bends are arcs sampled every few degrees.
 
-The ring is a rounded rectangle, 240 m x 120 m between the corner centres, drawn as the line
-between the two directions (x east, y north, metres). Each direction has a 2.5 m sidewalk
-(lane 0) and two 3.2 m lanes (1 = right, 2 = left, where overtaking happens). Speed limit
-30 km/h. On the two long sides: a mid-block zebra crossing (pedestrians have priority) and a
-T-junction with a short side road (one lane each way, sidewalks, a zebra across it).
+The ring is a rounded rectangle, 240 m x 120 m between the corner centres (bend radius 30 m),
+drawn as the line between the two directions (x east, y north, metres). Each direction has a
+2.5 m sidewalk (lane 0) and two 3.2 m lanes (1 = right, 2 = left, where overtaking happens).
+Speed limit 30 km/h. On each long side: a mid-block zebra crossing (pedestrians have priority)
+and a T-junction with a short side road (one lane each way, sidewalks, a zebra across it).
+
+Each end of the ring (straight 45 m, bend, the 60 m short side, bend, straight 45 m) is ONE
+edge on which lane changes are forbidden. SUMO gives all lanes of an edge one length, so on a
+bend the outer lane's cars move faster in space than the inner lane's and a lane change there
+makes a car jump along the road. A lane change started just before the bend would finish on
+it, and junction-internal lanes between two edges allow changes: hence one edge, with 45 m of
+straight road before each bend.
 """
 
 from __future__ import annotations
@@ -21,28 +28,29 @@ SPEED = 30 / 3.6
 LANE_W = 3.2
 SIDEWALK_W = 2.5
 CORNER_R = 30.0       # radius of the ring's centre line at the bends
-LENGTH_X, LENGTH_Y = 240.0, 60.0
 
 NODES = {
-    "S0": (0, 0), "SZ": (70, 0), "SJ": (150, 0), "S1": (240, 0),
-    "E0": (270, 30), "E1": (270, 90),
-    "N0": (240, 120), "NZ": (170, 120), "NJ": (80, 120), "N1": (0, 120),
-    "W0": (-30, 90), "W1": (-30, 30),
+    "S0a": (45, 0), "SZ": (70, 0), "SJ": (150, 0), "S1a": (195, 0),
+    "N0a": (195, 120), "NZ": (170, 120), "NJ": (80, 120), "N1a": (45, 120),
     "SD": (150, -50), "ND": (80, 170),
 }
-# ring edges in the counter-clockwise direction: id, from, to, bend centre (None = straight)
+# Ring edges in the counter-clockwise direction: id, from, to, way points in between given as
+# (point, centre of the arc that ends there or None for a straight piece).
 RING = [
-    ("s0", "S0", "SZ", None), ("s1", "SZ", "SJ", None), ("s2", "SJ", "S1", None),
-    ("c0", "S1", "E0", (240, 30)), ("e0", "E0", "E1", None), ("c1", "E1", "N0", (240, 90)),
-    ("n0", "N0", "NZ", None), ("n1", "NZ", "NJ", None), ("n2", "NJ", "N1", None),
-    ("c2", "N1", "W0", (0, 90)), ("w0", "W0", "W1", None), ("c3", "W1", "S0", (0, 30)),
+    ("s0", "S0a", "SZ", []), ("s1", "SZ", "SJ", []), ("s2", "SJ", "S1a", []),
+    ("east", "S1a", "N0a", [((240, 0), None), ((270, 30), (240, 30)), ((270, 90), None),
+                            ((240, 120), (240, 90))]),
+    ("n0", "N0a", "NZ", []), ("n1", "NZ", "NJ", []), ("n2", "NJ", "N1a", []),
+    ("west", "N1a", "S0a", [((0, 120), None), ((-30, 90), (0, 90)), ((-30, 30), None),
+                            ((0, 0), (0, 30))]),
 ]
+NO_CHANGE = {"east", "west"}
 SIDE = [("sd_in", "SD", "SJ"), ("sd_out", "SJ", "SD"), ("nd_in", "ND", "NJ"),
         ("nd_out", "NJ", "ND")]
 
 
 def arc(a, b, centre, step_deg=5.0):
-    """Points on the circle about `centre` from a to b (the shorter way)."""
+    """Points on the circle about `centre` from a to b (the shorter way), a excluded."""
     cx, cy = centre
     a0 = math.atan2(a[1] - cy, a[0] - cx)
     a1 = math.atan2(b[1] - cy, b[0] - cx)
@@ -50,31 +58,48 @@ def arc(a, b, centre, step_deg=5.0):
     n = max(2, int(abs(math.degrees(d)) / step_deg))
     r = math.hypot(a[0] - cx, a[1] - cy)
     return [(cx + r * math.cos(a0 + d * i / n), cy + r * math.sin(a0 + d * i / n))
-            for i in range(n + 1)]
+            for i in range(1, n + 1)]
 
 
-def lanes(bend: bool, n: int) -> str:
-    # Lanes of one curved edge share one length, so a lane change on a bend makes the car jump
-    # along the road: forbid lane changes there ("ignoring" is a class no vehicle has).
-    ch = ' changeLeft="ignoring" changeRight="ignoring"' if bend else ""
+def lanes(no_change: bool, n: int) -> str:
+    # Only the classes listed may change lanes; "ignoring" would be the empty set, which
+    # netconvert reads as "no restriction", so we name a class no vehicle here has.
+    ch = ' changeLeft="emergency" changeRight="emergency"' if no_change else ""
     out = [f'        <lane index="0" allow="pedestrian" width="{SIDEWALK_W}"/>']
     out += [f'        <lane index="{i}" disallow="pedestrian" width="{LANE_W}"{ch}/>'
             for i in range(1, n + 1)]
     return "\n".join(out)
 
 
-def edge(eid, fr, to, n, priority, centre=None, reverse=False):
-    attrs = f'id="{eid}" from="{fr}" to="{to}" priority="{priority}" numLanes="{n + 1}" speed="{SPEED:.4f}"'
-    if centre is not None:
-        pts = arc(NODES[fr], NODES[to], centre)
+def path(fr, to, way) -> tuple[list[tuple[float, float]], float]:
+    """Shape from node fr to node to (counter-clockwise) and its length along the middle of
+    the vehicle lanes."""
+    pts, length, last = [NODES[fr]], 0.0, NODES[fr]
+    for p, centre in list(way) + [(NODES[to], None)]:
+        if centre is None:
+            length += math.hypot(p[0] - last[0], p[1] - last[1])
+            pts.append(p)
+        else:
+            pts += arc(last, p, centre)
+            length += (CORNER_R + LANE_W) * math.pi / 2  # counter-clockwise: lanes outside
+        last = p
+    return pts, length
+
+
+def edge(eid, fr, to, n, priority, way=(), reverse=False):
+    attrs = (f'id="{eid}" from="{fr}" to="{to}" priority="{priority}" numLanes="{n + 1}" '
+             f'speed="{SPEED:.4f}"')
+    if way:
+        pts, length = path(to, fr, way) if reverse else path(fr, to, way)
+        if reverse:
+            # the same road driven clockwise: lanes lie inside the centre line
+            pts = pts[::-1]
+            length -= sum(2 * LANE_W * math.pi / 2 for _, c in way if c is not None)
         shape = " ".join(f"{x:.3f},{y:.3f}" for x, y in pts)
-        # One length for all lanes: take the radius halfway across the vehicle lanes so that
+        # One length for all lanes: measured halfway across the vehicle lanes, so that
         # neither lane's cars move much faster or slower in space than their speed says.
-        # Counter-clockwise the lanes lie outside the centre line, clockwise inside.
-        r = CORNER_R + (-LANE_W if reverse else LANE_W)
-        length = r * math.pi / 2
         attrs += f' shape="{shape}" length="{length:.3f}"'
-    return f"    <edge {attrs}>\n{lanes(centre is not None, n)}\n    </edge>"
+    return f"    <edge {attrs}>\n{lanes(eid.lstrip('-') in NO_CHANGE, n)}\n    </edge>"
 
 
 def main() -> None:
@@ -84,9 +109,9 @@ def main() -> None:
         nod.append(f'    <node id="{nid}" x="{x}" y="{y}" type="{t}"/>')
     nod.append("</nodes>")
     edg = ["<edges>"]
-    for eid, fr, to, c in RING:
-        edg.append(edge(eid, fr, to, 2, 3, c))
-        edg.append(edge("-" + eid, to, fr, 2, 3, c, reverse=True))
+    for eid, fr, to, way in RING:
+        edg.append(edge(eid, fr, to, 2, 3, way))
+        edg.append(edge("-" + eid, to, fr, 2, 3, way, reverse=True))
     for eid, fr, to in SIDE:
         edg.append(edge(eid, fr, to, 1, 1))
     edg.append("</edges>")
