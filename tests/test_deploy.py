@@ -178,9 +178,8 @@ def core_venv(tmp_path_factory) -> dict:
         return r
 
     wheels = tmp / "wheels"
-    # --no-build-isolation: build with this venv's setuptools (the image's pip fetches it)
-    run(sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
-        "--wheel-dir", wheels, ".")
+    # as in the image: pip fetches the build backend (pyproject's build-system) itself
+    run(sys.executable, "-m", "pip", "wheel", "--no-deps", "--wheel-dir", wheels, ".")
     venv = tmp / "venv"
     run(base, "-m", "venv", venv)
     py = venv / "bin" / "python"
