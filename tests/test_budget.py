@@ -197,6 +197,14 @@ def test_onnxruntime_fills_shapes_onnx_cannot_infer(tmp_path):
     assert c.ort_shapes >= 1 and c.summary()["shapes_from_onnxruntime"] == c.ort_shapes
 
 
+def test_long_graph_does_not_recurse_too_deep(tmp_path):
+    x = helper.make_tensor_value_info("t0", F, [1, 10])
+    y = helper.make_tensor_value_info("t3000", F, None)
+    nodes = [helper.make_node("Relu", [f"t{i}"], [f"t{i + 1}"]) for i in range(3000)]
+    c = count_model(_save(tmp_path / "m.onnx", nodes, [x], [y]))
+    assert c.elementwise_ops == 3000 * 10 and c.peak_activation_bytes == 80
+
+
 # --- peak activation memory over tensor lifetimes ----------------------------------------------
 
 def test_peak_activation_by_hand(tmp_path):

@@ -258,6 +258,10 @@ class _Graph:
         self.outputs = [o.name for o in g.output]
         self._const: dict[str, bool] = {}
         self._shape: dict[str, bool] = {}
+        for n in self.nodes:  # in topological order, so the recursion below stays shallow
+            for o in n.output:
+                if o:
+                    self.is_shape_value(o)
 
     def is_const(self, name: str) -> bool:
         if name in self._const:
