@@ -390,6 +390,9 @@ def test_qdq_precision_and_lstm_fallback_on_ethos(tmp_path):
     assert c.macs_by_precision == {"int8": CONV_MACS, "fp32": LSTM_MACS, "other": 0}
     assert c.int8_coverage == pytest.approx(CONV_MACS / (CONV_MACS + LSTM_MACS))
     assert c.params == 4 * 3 * 9 + 4 * 8 * 256 + 4 * 8 * 8 + 8 * 8
+    # Q/DQ taken as fused: x stays uint8 (192 B) into the conv, whose output is stored as
+    # its quantized form (256 B, not 1024 B of float): peak 448 B at the conv
+    assert c.peak_activation_bytes == 192 + 256 and c.peak_at == "conv"
     dev = load_device("ethos-u55-256")
     v = verdict(c, dev, fps=10)
     conv_ops = 2 * CONV_MACS  # no bias, no activation
@@ -464,6 +467,9 @@ def test_cli_json_keys_exit_codes_per_layer_and_streaming(tmp_path):
     assert "core MACs" in r.stdout and "convention" in r.stdout
     r = run(cli, ["budget", str(enc), "--fps", "1e9", "--device", "rpi4-cpu"])
     assert r.exit_code == 1 and "over budget" in r.output and "time" in r.output
+    tiny = _device_file(tmp_path, sram_bytes="100")
+    r = run(cli, ["budget", str(enc), "--device", str(tiny), "--fps", "1"])
+    assert r.exit_code == 1 and "sram" in r.output and "time" not in r.stderr
     r = run(cli, ["budget", str(enc), "--device", "nope"])
     assert r.exit_code == 2 and "unknown device" in r.output
     r = run(cli, ["budget", str(enc), "--fps", "0"])
