@@ -342,7 +342,7 @@ class _LaneDirections:
 
     def __init__(self, traci):
         self.traci = traci
-        self.cache: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
+        self.cache: dict[str, tuple[list[float], list[float], float]] = {}
 
     def curved(self, lane_id: str, pos: float, span_m: float = 5.0) -> bool:
         """Whether the lane bends (more than 2 deg over +-span_m) at pos."""
@@ -354,17 +354,21 @@ class _LaneDirections:
         """Lane direction at pos plus SUMO's offset from it, capped (nan: the lane's own)."""
         if not lane_id:
             return sumo_heading
-        if lane_id not in self.cache:
-            shape = np.array(self.traci.lane.getShape(lane_id), dtype=np.float64)
-            cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(shape, axis=0).T))])
+        entry = self.cache.get(lane_id)
+        if entry is None:
+            shape = [tuple(p) for p in self.traci.lane.getShape(lane_id)]
+            cum = [0.0]
+            for (x0, y0), (x1, y1) in zip(shape[:-1], shape[1:], strict=True):
+                cum.append(cum[-1] + math.hypot(x1 - x0, y1 - y0))
             length = self.traci.lane.getLength(lane_id)
-            self.cache[lane_id] = (shape, cum, cum[-1] / length if length > 0 else 1.0)
-        shape, cum, factor = self.cache[lane_id]
-        if len(shape) < 2:
+            dirs = [math.atan2(y1 - y0, x1 - x0)
+                    for (x0, y0), (x1, y1) in zip(shape[:-1], shape[1:], strict=True)]
+            entry = self.cache[lane_id] = (cum, dirs, cum[-1] / length if length > 0 else 1.0)
+        cum, dirs, factor = entry
+        if not dirs:
             return sumo_heading
-        j = int(np.clip(np.searchsorted(cum, pos * factor), 1, len(shape) - 1))
-        d = shape[j] - shape[j - 1]
-        lane_h = math.atan2(d[1], d[0])
+        j = min(max(bisect.bisect_left(cum, pos * factor), 1), len(dirs))
+        lane_h = dirs[j - 1]
         if math.isnan(sumo_heading):
             return lane_h
         off = (sumo_heading - lane_h + math.pi) % (2 * math.pi) - math.pi
@@ -448,19 +452,18 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
     last_change: dict[str, float] = {}
     bend_change_pos: list[float] = []
     passes: list[dict] = []
-    ego_left = False
     for k in range(n_steps):
         if k:
             traci.simulationStep()
             teleports += traci.simulation.getStartingTeleportNumber()
             collisions += traci.simulation.getCollidingVehiclesNumber()
-        if EGO_ID not in traci.vehicle.getIDList():
-            ego_left = True
+        try:
+            front = traci.vehicle.getPosition(EGO_ID)
+        except traci.TraCIException:
             raise EdgetrajError(f"the ego left the simulation after {k * STEP_S:.1f} s "
-                                "(its route ended); the network must let it drive on")
+                                "(its route ended); the network must let it drive on") from None
         if cfg.osm and k % 10 == 0:
             _retarget_osm_ego(traci, cfg, rng)
-        front = traci.vehicle.getPosition(EGO_ID)
         cx, cy, heading, s = ego_path.update(front)
         t = traci.simulation.getTime()
         tr["t"][k], tr["x"][k], tr["y"][k], tr["heading"][k], tr["s"][k] = t, cx, cy, heading, s
@@ -537,7 +540,7 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
         "bend_lane_change_events": bend_change_pos[:50],
         "passes": len(passes),
         "ego_passes": sum(1 for p in passes if EGO_ID in (p["passer"], p["passed"])),
-        "pass_events": passes[:200], "ego_left": ego_left,
+        "pass_events": passes[:200],
         "vehicles_departed_total": int(traci.simulation.getDepartedNumber()),
         "end_time_s": float(traci.simulation.getTime()),
     }
@@ -559,6 +562,8 @@ def _passes(prev_order: dict[str, list[str]], lanes_now: dict, t: float) -> list
         lane = {v: li for _, v, li in now}
         pos = {v: p for p, v, _ in now}
         common = [v for _, v, _ in now if v in rank_before]
+        if [v for v in before if v in lane] == common:
+            continue  # nobody changed places (the usual case)
         for i, a in enumerate(common):
             for b in common[i + 1:]:
                 # a is behind b now; if a was ahead before, b passed a
