@@ -199,8 +199,14 @@ def predict(model, streaming, data, out, video, every, fps, threads, overwrite, 
 
     if bool(model) == bool(streaming):
         raise EdgetrajError("predict: give either --model MODEL.onnx or --streaming ENCODER TEMPORAL")
+    import sys
+
+    def progress(done, total):  # a one-line counter, only where a person watches
+        if sys.stderr.isatty() and (done % 25 == 0 or done == total):
+            sys.stderr.write(f"\rpredict: {done}/{total} frames" + ("\n" if done == total else ""))
+
     r = predict_recording(model or tuple(streaming), data, out, video=video, every=every,
-                          threads=threads, fps=fps, overwrite=overwrite)
+                          threads=threads, fps=fps, overwrite=overwrite, progress=progress)
     if as_json:
         _echo_json(r)
     else:

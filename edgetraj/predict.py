@@ -66,9 +66,10 @@ def _describe(model) -> str:
 
 def predict_recording(model, data, out, video: bool = False, every: int = 10,
                       threads: int = 2, fps: float | None = None, overwrite: bool = False,
-                      progress: Callable[[int], None] | None = None) -> dict:
+                      progress: Callable[[int, int], None] | None = None) -> dict:
     """Predict every frame of recording `data` with `model` (a window model path or an
-    (encoder, temporal) pair) into folder `out`; returns the summary (also in the JSON)."""
+    (encoder, temporal) pair) into folder `out`; returns the summary (also in the JSON).
+    `progress(done, total)` is called after each frame."""
     import cv2
 
     from edgetraj.atomic import atomic_directory, write_json, write_text
@@ -109,12 +110,10 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
             img = cv2.imread(str(rec.image_path(i)), cv2.IMREAD_COLOR)
             if img is None:
                 raise EdgetrajError(f"{rec.image_path(i)} (row {i}): cannot decode image")
-            try:
-                pred = p.push(img, float(rec.t[i]), odometry[i])
-            except EdgetrajError as e:  # name the image and row, not the push count
-                raise EdgetrajError(f"{rec.image_path(i)} (row {i}): {e}") from None
+            pred = p.push(img, float(rec.t[i]), odometry[i],
+                          source=f"{rec.image_path(i)} (row {i})")
             if progress is not None:
-                progress(1)
+                progress(i + 1, len(rec))
             if pred is None:
                 continue
             pred = pred.astype(np.float64)

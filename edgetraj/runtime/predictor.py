@@ -204,11 +204,12 @@ class Predictor:
         self._pushed = 0
 
     def push(self, frame_bgr: np.ndarray, timestamp: float | None = None,
-             odometry=None) -> np.ndarray | None:
+             odometry=None, source: str | None = None) -> np.ndarray | None:
         """Add the newest camera frame; returns the (H, 2) trajectory once n_past frames are
         in, else None. With timestamps (seconds), each must be after the previous one; give
-        them on every push or on none."""
-        where = f"push {self._pushed}"
+        them on every push or on none. `source` names the frame in error messages (a file
+        and row, say; default: the push count)."""
+        where = source or f"push {self._pushed}"
         if self._timed is not None and self._timed != (timestamp is not None):
             raise EdgetrajError(f"{where}: timestamps were given on "
                                 f"{'earlier' if self._timed else 'no earlier'} pushes; give "
