@@ -64,6 +64,12 @@ def _block(r: dict, title: str) -> list[str]:
         f"  weights            {_mb(r['weight_bytes'])}  [{wby}]",
         f"  peak activations   {_mb(r['peak_activation_bytes'])}  (at {r['peak_at']})",
     ]
+    if r["unknown_size_tensors"]:
+        lines.append(f"  WARNING: {r['unknown_size_tensors']} tensors of unknown size are not in "
+                     "the peak activation figure")
+    if r.get("shapes_from_onnxruntime"):
+        lines.append(f"  note: {r['shapes_from_onnxruntime']} tensor shapes came from "
+                     "onnxruntime (onnx's shape inference could not give them)")
     if r["unknown_ops"]:
         lines.append(f"  UNKNOWN OPS, NOT COUNTED: {', '.join(sorted(set(r['unknown_ops'])))}"
                      " -- every figure below is a lower bound")
