@@ -206,6 +206,39 @@ def test_core_install_is_torch_free_and_small(core_venv):
     assert core_venv["size_mb"] < CORE_LIMIT_MB
 
 
+# What Debian 12 slim (the base image) has without any apt-get: glibc's libraries, libstdc++
+# and libgcc_s (apt itself depends on them), zlib (an essential package).
+BASE_IMAGE_LIBS = {"linux-vdso.so.1", "libc.so.6", "ld-linux-x86-64.so.2", "libm.so.6",
+                   "libpthread.so.0", "libdl.so.2", "librt.so.1", "libutil.so.1",
+                   "libstdc++.so.6", "libgcc_s.so.1", "libz.so.1"}
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not shutil.which("ldd"), reason="ldd not available")
+def test_core_install_needs_no_system_library_beyond_the_slim_base(core_venv):
+    """Every shared object of the core install finds its libraries in the install itself or
+    among the base image's: the runtime stage needs no apt packages."""
+    site = next((core_venv["venv"] / "lib").glob("python3*/site-packages"))
+    sos = sorted(str(p) for p in site.rglob("*.so*") if p.is_file())
+    assert len(sos) > 20
+    foreign = {}
+    for k in range(0, len(sos), 50):
+        out = subprocess.run(["ldd", *sos[k:k + 50]], capture_output=True, text=True).stdout
+        current = None
+        for line in out.splitlines():
+            if not line.startswith(("\t", " ")):
+                current = line.rstrip(":")
+                continue
+            parts = line.split()
+            name = Path(parts[0]).name
+            path = parts[2] if len(parts) > 2 and parts[1] == "=>" else parts[0]
+            if "not found" in line or (not path.startswith(str(core_venv["venv"]))
+                                       and name not in BASE_IMAGE_LIBS
+                                       and not name.startswith("statically")):
+                foreign.setdefault(name, Path(current).name)
+    assert not foreign, f"system libraries the slim base may lack: {foreign}"
+
+
 def edgetraj(core_venv, *args, cwd=None) -> subprocess.CompletedProcess:
     return subprocess.run([str(core_venv["bin"] / "edgetraj"), *map(str, args)],
                           capture_output=True, text=True, env=core_venv["env"],
