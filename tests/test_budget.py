@@ -249,6 +249,7 @@ def test_external_data_inside_folder_is_counted_without_reading_it(tmp_path):
     ("../secret.bin", "outside the model's folder"),
     ("sub/../../secret.bin", "outside the model's folder"),
     ("/etc/passwd", "absolute"),
+    ("C:/Windows/secret.bin", "absolute"),
     ("missing.bin", "missing"),
 ])
 def test_external_data_traversal_is_refused(tmp_path, location, message):

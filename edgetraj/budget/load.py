@@ -18,7 +18,7 @@ read, except for small tensors (shape constants) that shape inference needs.
 from __future__ import annotations
 
 import os
-from pathlib import Path
+from pathlib import Path, PureWindowsPath
 
 import onnx
 from onnx import TensorProto
@@ -126,7 +126,7 @@ def _check_external_data(path: Path, model: onnx.ModelProto) -> None:
         loc = info.get("location", "")
         if not loc:
             raise EdgetrajError(f"{where} has no location")
-        if os.path.isabs(loc) or loc.startswith(("/", "\\")) or ":" in loc:
+        if os.path.isabs(loc) or PureWindowsPath(loc).drive or loc.startswith(("/", "\\")):
             raise EdgetrajError(f"{where} location {loc!r} is absolute (refused)")
         target = (base / loc).resolve()
         if target != base and base not in target.parents:
