@@ -231,7 +231,8 @@ def simulate(level, out, seed, frames, frame_interval, network, osm, sensor_nois
     """Simulate a Level 1/2 recording with SUMO and the BEV camera renderer."""
     from edgetraj.sim import simulate as run_simulation
 
-    with click.progressbar(length=1, label="simulate", file=None if not quiet else open("/dev/null", "w")) as bar:  # noqa: E501
+    with click.progressbar(length=1, label="simulate", hidden=quiet, file=click.get_text_stream(
+            "stderr")) as bar:
         def on_frame(done, total):
             bar.length = total
             bar.update(done - bar.pos)

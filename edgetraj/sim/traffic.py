@@ -294,6 +294,9 @@ def _sumo_args(cfg: TrafficConfig) -> list[str]:
         "--step-length", str(STEP_S),
         "--seed", str(int(cfg.seed) % 2**31),
         "--time-to-teleport", "-1",          # a stuck car waits, it never jumps
+        # ... and a gridlock at a junction (cars waiting for each other in a circle, seen on
+        # small OSM loops) dissolves: after 10 s a car ignores the one blocking the junction
+        "--ignore-junction-blocker", "10",
         "--lanechange.duration", "3",        # lane changes take 3 s, not one step
         "--collision.action", "warn",
         "--ignore-route-errors", "true",
@@ -427,6 +430,23 @@ def _retarget_osm_ego(traci, cfg: TrafficConfig, rng) -> None:
             continue
 
 
+STUCK_S = 90.0
+
+
+def _clear_gridlock(traci) -> int:
+    """OSM: take out cars that have waited STUCK_S (never the ego).
+
+    Imported networks can lock up (cars waiting for each other round a small loop); with
+    teleports off nothing would ever move again. A stuck car leaves the scene, it does not
+    jump."""
+    n = 0
+    for vid in traci.vehicle.getIDList():
+        if vid != EGO_ID and traci.vehicle.getWaitingTime(vid) > STUCK_S:
+            traci.vehicle.remove(vid)
+            n += 1
+    return n
+
+
 def _simulate(traci, conn, cfg: TrafficConfig) -> None:
     rng = np.random.default_rng(cfg.seed + 7919)
     vtype_kind = dict(KIND)
@@ -448,7 +468,7 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
     chunk: list[Frame] = []
     prev_order: dict[str, list[str]] = {}
     prev_lane: dict[str, tuple[str, int]] = {}
-    lane_changes = bend_lane_changes = 0
+    lane_changes = bend_lane_changes = removed = departed = 0
     last_change: dict[str, float] = {}
     bend_change_pos: list[float] = []
     passes: list[dict] = []
@@ -457,6 +477,7 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
             traci.simulationStep()
             teleports += traci.simulation.getStartingTeleportNumber()
             collisions += traci.simulation.getCollidingVehiclesNumber()
+            departed += traci.simulation.getDepartedNumber()
         try:
             front = traci.vehicle.getPosition(EGO_ID)
         except traci.TraCIException:
@@ -464,6 +485,8 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
                                 "(its route ended); the network must let it drive on") from None
         if cfg.osm and k % 10 == 0:
             _retarget_osm_ego(traci, cfg, rng)
+        if cfg.osm and k % 100 == 0:
+            removed += _clear_gridlock(traci)
         cx, cy, heading, s = ego_path.update(front)
         t = traci.simulation.getTime()
         tr["t"][k], tr["x"][k], tr["y"][k], tr["heading"][k], tr["s"][k] = t, cx, cy, heading, s
@@ -538,10 +561,10 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
         "teleports": int(teleports), "collisions": int(collisions),
         "lane_changes": int(lane_changes), "lane_changes_on_bends": int(bend_lane_changes),
         "bend_lane_change_events": bend_change_pos[:50],
-        "passes": len(passes),
+        "passes": len(passes), "removed_stuck_vehicles": int(removed),
         "ego_passes": sum(1 for p in passes if EGO_ID in (p["passer"], p["passed"])),
         "pass_events": passes[:200],
-        "vehicles_departed_total": int(traci.simulation.getDepartedNumber()),
+        "vehicles_departed_while_recording": int(departed),
         "end_time_s": float(traci.simulation.getTime()),
     }
     conn.send(("done", (tr, summary)))
