@@ -141,12 +141,14 @@ def compose(frame_bgr: np.ndarray, pred: np.ndarray, truth: np.ndarray | None = 
     for text in lines[:2]:
         cv2.putText(panel, text, (8, y), _FONT, 0.55, (235, 235, 235), 1, cv2.LINE_AA)
         y += 24
-    x = img.shape[1] - 330
-    for name, colour in (("truth", TRUTH), ("predicted", PREDICTED), ("ego now", EGO)):
-        if name == "truth" and truth is None:
-            name = "truth (past end)"
-        cv2.rectangle(panel, (x, 12), (x + 22, 24), colour, 2)
-        cv2.putText(panel, name, (x + 28, 24), _FONT, 0.5, colour, 1, cv2.LINE_AA)
-        x += 40 + 10 * len(name)
+    legend = (("truth" if truth is not None else "truth (past end)", TRUTH),
+              ("predicted", PREDICTED), ("ego now", EGO))
+    widths = [28 + cv2.getTextSize(name, _FONT, 0.5, 1)[0][0] + 18 for name, _ in legend]
+    x = img.shape[1] - sum(widths)  # right-aligned, whatever the labels
+    for (name, colour), wd in zip(legend, widths, strict=True):
+        # on the second text row, the shorter one
+        cv2.rectangle(panel, (x, 34), (x + 22, 46), colour, 2)
+        cv2.putText(panel, name, (x + 28, 46), _FONT, 0.5, colour, 1, cv2.LINE_AA)
+        x += wd
     out = np.vstack([img, panel])
     return out[: out.shape[0] // 2 * 2, : out.shape[1] // 2 * 2]
