@@ -74,6 +74,9 @@ class TrainConfig:
     # Small random shifts of the whole window's frames (pixels at model resolution); helps
     # a model trained on a few hundred windows. 0 disables.
     augment_shift_px: int = 0
+    # Batches are made of groups of this many consecutive windows, which share frames: the
+    # encoder then runs ~group-fold fewer times per batch. 1 = a plain shuffle of windows.
+    window_group: int = 5
 
 
 @dataclass
@@ -178,6 +181,7 @@ def validate(cfg: Config) -> None:
         (0 <= m.lstm_dropout < 1 and 0 <= m.fc_dropout < 1, "dropouts must be in [0, 1)"),
         (t.optimizer in ("adam", "nadam"), "train.optimizer must be adam or nadam"),
         (t.batch_size >= 1 and t.epochs >= 1, "train.batch_size and train.epochs must be >= 1"),
+        (t.window_group >= 1, "train.window_group must be >= 1"),
     ]
     for ok, msg in checks:
         if not ok:

@@ -127,6 +127,14 @@ class TrajectoryNet(nn.Module):
     def forward(self, frames: torch.Tensor, odometry: torch.Tensor | None = None):
         return self.forward_normalised(frames, odometry) * self.target_std + self.target_mean
 
+    def forward_shared(self, unique_frames: torch.Tensor, index: torch.Tensor,
+                       odometry: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalised outputs for windows that share frames: the encoder runs once per unique
+        frame (U, H, W, 3) and `index` (B, n) picks each window's features. Overlapping
+        windows share n-1 of their n frames, so this is what makes training affordable on a
+        CPU; the result equals forward_normalised on the gathered frames (in eval mode)."""
+        return self.temporal(self.encoder(unique_frames)[index], odometry)
+
 
 def build_model(cfg: Config) -> TrajectoryNet:
     return TrajectoryNet(cfg)

@@ -39,16 +39,17 @@ def set_determinism(seed: int, threads: int) -> None:
 
 def batch_tensors(ds: Dataset, w: Windows, idx: np.ndarray, shift_px: int = 0,
                   rng: np.random.Generator | None = None):
-    frames = ds.frames[w.frame_idx[idx]]  # (B, n, H, W, 3)
+    """The unique frames of windows `idx` (U, H, W, 3), each window's index into them (B, n),
+    odometry and flat targets. Frames shared by overlapping windows are decoded once."""
+    frame_ids, index = np.unique(w.frame_idx[idx], return_inverse=True)
+    frames = ds.frames[frame_ids]
     if shift_px and rng is not None:
-        # one random translation per window (all its frames alike: motion stays consistent)
-        out = np.empty_like(frames)
-        for b in range(len(idx)):
-            dy, dx = rng.integers(-shift_px, shift_px + 1, size=2)
-            out[b] = np.roll(frames[b], (dy, dx), axis=(1, 2))
-        frames = out
-    return (torch.from_numpy(frames), torch.from_numpy(w.odometry[idx]),
-            torch.from_numpy(w.target[idx].reshape(len(idx), -1)))
+        # one random translation per batch (frames of a window must move alike, and
+        # windows share frames)
+        dy, dx = rng.integers(-shift_px, shift_px + 1, size=2)
+        frames = np.roll(frames, (dy, dx), axis=(1, 2))
+    return (torch.from_numpy(frames), torch.from_numpy(index.reshape(len(idx), -1)),
+            torch.from_numpy(w.odometry[idx]), torch.from_numpy(w.target[idx].reshape(len(idx), -1)))
 
 
 @torch.no_grad()
@@ -56,13 +57,23 @@ def predict(model: TrajectoryNet, ds: Dataset, w: Windows, batch_size: int = 100
     """(N, H, 2) predicted positions in metres."""
     model.eval()
     out = []
+    std, mean = model.target_std, model.target_mean
     for start in range(0, len(w), batch_size):
         idx = np.arange(start, min(start + batch_size, len(w)))
-        frames, odo, _ = batch_tensors(ds, w, idx)
-        out.append(model(frames, odo).numpy())
+        frames, index, odo, _ = batch_tensors(ds, w, idx)
+        out.append((model.forward_shared(frames, index, odo) * std + mean).numpy())
     if not out:
         return np.zeros((0, model.horizon, 2), np.float32)
     return np.concatenate(out).reshape(len(w), -1, 2)
+
+
+def batch_order(n_windows: int, batch_size: int, group: int, rng: np.random.Generator):
+    """Shuffled batches made of `group` consecutive windows each (consecutive windows share
+    n-1 frames, so a batch costs ~group-fold fewer encoder passes); group 1 is a plain
+    shuffle."""
+    starts = rng.permutation(np.arange(0, n_windows, group))
+    order = np.concatenate([np.arange(s, min(s + group, n_windows)) for s in starts])
+    return [order[s:s + batch_size] for s in range(0, len(order), batch_size)]
 
 
 def _save_state_dict(sd: dict, path: Path) -> None:
@@ -144,7 +155,7 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
     }
     rng = np.random.default_rng(cfg.train.seed)
     for _ in range(start_epoch - 1):  # keep the shuffle stream identical across a resume
-        rng.permutation(len(tr))
+        _epoch_batches(tr, cfg, rng)
     loss_fn = torch.nn.MSELoss()
     epochs = range(start_epoch, cfg.train.epochs + 1)
     bar = None
@@ -156,15 +167,14 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
     for epoch in epochs:
         t0 = time.perf_counter()
         model.train()
-        order = rng.permutation(len(tr))
         total, count = 0.0, 0
-        for s in range(0, len(order), cfg.train.batch_size):
-            idx = order[s:s + cfg.train.batch_size]
+        for idx in _epoch_batches(tr, cfg, rng):
             if len(idx) < 2:
                 continue  # BatchNorm needs more than one sample
-            frames, odo, target = batch_tensors(ds, tr, idx, cfg.train.augment_shift_px, rng)
+            frames, index, odo, target = batch_tensors(ds, tr, idx, cfg.train.augment_shift_px,
+                                                       rng)
             target_n = (target - model.target_mean) / model.target_std
-            loss = loss_fn(model.forward_normalised(frames, odo), target_n)
+            loss = loss_fn(model.forward_shared(frames, index, odo), target_n)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -202,6 +212,10 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
             "epochs_run": int(rows[-1]["epoch"]) if rows else 0}
     write_json(out / "run.json", run)
     return run
+
+
+def _epoch_batches(tr: Windows, cfg: Config, rng: np.random.Generator):
+    return batch_order(len(tr), cfg.train.batch_size, cfg.train.window_group, rng)
 
 
 def _write_metrics(path: Path, rows: list[dict]) -> None:

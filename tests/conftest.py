@@ -17,9 +17,10 @@ def write_synthetic_recording(out: Path, n_frames: int = 80, seed: int = 0, dt: 
                               image_size: tuple[int, int] = (800, 600)) -> Path:
     """A drive along a gentle S-curve with a stop in the middle, in the paper's format.
 
-    The frames are a crude BEV drawing (road edges and dashes that move with the ego, and a
-    'pedestrian' block ahead while the ego is about to stop) so the images carry the signal a
-    model can learn from. Positions are written in CARLA's left-handed convention.
+    The frames are a crude BEV drawing through the real camera model (world-fixed landmarks
+    that slide by with the ego's motion, and a 'pedestrian' block ahead while the ego is about
+    to stop) so the images carry the signal a model can learn from. Positions are written in
+    CARLA's left-handed convention.
     """
     import cv2
 
@@ -31,20 +32,36 @@ def write_synthetic_recording(out: Path, n_frames: int = 80, seed: int = 0, dt: 
     # speed profile (m/s): cruise at ~8.3 (30 km/h), stop around the middle, go again
     tt = t - t[0]
     mid = tt[n_frames // 2]
-    speed = 8.3 * np.clip(np.abs(tt - mid) / 6.0, 0, 1)
+    speed = 8.3 * np.clip(np.abs(tt - mid) / 6.0, 0, 1) * (0.6 + 0.4 * np.sin(tt / 7.0))
     yaw_rate = 0.08 * np.sin(tt / 8.0)  # rad/s, right-handed (CCW +)
     heading = np.concatenate([[0.0], np.cumsum(yaw_rate[1:] * np.diff(tt))])
     step = speed[1:] * np.diff(tt)
     x = np.concatenate([[100.0], 100.0 + np.cumsum(step * np.cos(heading[1:]))])
     y_rh = np.concatenate([[50.0], 50.0 + np.cumsum(step * np.sin(heading[1:]))])
     w, h = image_size
+    # world-fixed landmarks beside the road (every 6 m, 4-9 m to either side): the BEV
+    # camera sees them slide by as the ego moves, which is the signal a model learns from
+    from edgetraj.camera import ego_to_pixel
+    from edgetraj.windows import to_ego
+
+    path_len = np.concatenate([[0.0], np.cumsum(step)])
+    marks_s = np.arange(-20.0, path_len[-1] + 40.0, 6.0)
+    mx = np.interp(marks_s, path_len, x, left=np.nan, right=np.nan)
+    my = np.interp(marks_s, path_len, y_rh, left=np.nan, right=np.nan)
+    head_at = np.interp(marks_s, path_len, heading)
+    ok = np.isfinite(mx)
+    mx, my, head_at = mx[ok], my[ok], head_at[ok]
+    side = rng.choice([-1.0, 1.0], len(mx)) * rng.uniform(4.0, 9.0, len(mx))
+    marks = np.stack([mx - side * np.sin(head_at), my + side * np.cos(head_at)], 1)
+    colours = rng.integers(60, 255, (len(marks), 3))
     names = []
     for i in range(n_frames):
         img = np.full((h, w, 3), 90, np.uint8)
-        cv2.rectangle(img, (0, h // 2 - 120), (w, h // 2 + 120), (60, 60, 60), -1)
-        off = int((np.sum(step[:i]) * 26.67) % 120)
-        for u in range(-off, w, 120):
-            cv2.line(img, (u, h // 2), (u + 60, h // 2), (255, 255, 255), 6)
+        cv2.rectangle(img, (0, h // 2 - 100), (w, h // 2 + 100), (60, 60, 60), -1)
+        px = ego_to_pixel(to_ego(marks, np.array([x[i], y_rh[i]]), heading[i]), w, h)
+        for (u, v), col in zip(px, colours, strict=True):
+            if -40 < u < w + 40 and -40 < v < h + 40:
+                cv2.circle(img, (int(u), int(v)), max(6, w // 16), tuple(int(c) for c in col), -1)
         if 0 < mid - tt[i] < 6.0:  # a pedestrian ahead while the ego slows for it
             u = int(w / 2 + (mid - tt[i]) * 4.0 * 26.67 / 2)
             cv2.rectangle(img, (min(u, w - 20), h // 2 - 40), (min(u + 20, w), h // 2 + 40),

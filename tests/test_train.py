@@ -5,7 +5,7 @@ import shutil
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import TINY_OVERRIDES, tiny_config, write_synthetic_recording
+from conftest import TINY_OVERRIDES, tiny_config
 
 from edgetraj.cli import cli
 from edgetraj.errors import EdgetrajError
@@ -27,15 +27,28 @@ def test_run_folder_has_everything_and_no_pickle(trained_run):
     assert len(_metrics(trained_run)) == 3
 
 
-def test_training_lowers_the_validation_loss(tmp_path):
-    rec = tmp_path / "rec"
-    write_synthetic_recording(rec, n_frames=160, seed=1)
+@pytest.fixture(scope="module")
+def simulated_recording(tmp_path_factory):
+    """A short real scenario-engine run (SUMO + renderer), frames at a quarter size."""
+    from edgetraj.sim import simulate
+
+    out = tmp_path_factory.mktemp("sim") / "level1"
+    simulate(out, level=1, seed=3, frames=360, image_size=(200, 150))
+    return out
+
+
+def test_training_lowers_the_validation_loss(simulated_recording, tmp_path):
     run = tmp_path / "run"
-    train([rec], run, tiny_config("train.epochs=8", "train.lr=0.003"), progress=False,
-          log=lambda m: None)
+    train([simulated_recording], run, tiny_config("train.epochs=4", "train.lr=0.003"),
+          progress=False, log=lambda m: None)
     rows = _metrics(run)
-    val = [float(r["val_loss"]) for r in rows]
-    assert min(val[1:]) < val[0]
+    tr = [float(r["train_loss"]) for r in rows]
+    va = [float(r["val_loss"]) for r in rows]
+    assert tr[-1] < 0.85 * tr[0], tr  # it learns
+    assert min(va[1:]) < va[0], va    # and that carries over to held-out windows
+    best = json.loads((run / "run.json").read_text())
+    assert best["best_val_loss"] == pytest.approx(min(va), rel=1e-5)
+    assert best["best_epoch"] == 1 + int(np.argmin(va))
 
 
 def test_same_seed_same_metrics(synthetic_recording, tmp_path):
@@ -158,3 +171,30 @@ def test_inspect_cli(reference_table, synthetic_recording, tmp_path):
     bad.write_text("\n".join([lines[0], lines[2], lines[1]] + lines[3:]) + "\n")
     r = runner.invoke(cli, ["inspect", str(bad)])
     assert r.exit_code == 2 and "time not increasing" in r.output
+
+
+def test_shared_frames_forward_equals_plain_forward(trained_run, synthetic_recording):
+    import torch
+
+    from edgetraj.dataset import load_dataset
+    from edgetraj.train import batch_tensors
+
+    model, cfg, _ = load_run(trained_run)
+    ds = load_dataset([synthetic_recording], cfg.data)
+    w = ds.split("train")
+    idx = np.arange(0, 6)
+    frames, index, odo, _ = batch_tensors(ds, w, idx)
+    assert len(frames) < index.numel()  # overlapping windows share frames
+    with torch.no_grad():
+        shared = model.forward_shared(frames, index, odo)
+        plain = model.forward_normalised(torch.from_numpy(ds.frames[w.frame_idx[idx]]), odo)
+    torch.testing.assert_close(shared, plain, rtol=1e-5, atol=1e-5)
+
+
+def test_batch_order_covers_every_window_once():
+    from edgetraj.train import batch_order
+
+    batches = batch_order(23, 10, 5, np.random.default_rng(0))
+    flat = np.concatenate(batches)
+    assert sorted(flat.tolist()) == list(range(23))
+    assert [len(b) for b in batches] == [10, 10, 3]
