@@ -229,10 +229,11 @@ def predict(model, streaming, data, out, video, every, fps, threads, overwrite, 
 def simulate(level, out, seed, frames, frame_interval, network, osm, sensor_noise, overwrite,
              quiet):
     """Simulate a Level 1/2 recording with SUMO and the BEV camera renderer."""
+    import sys
+
     from edgetraj.sim import simulate as run_simulation
 
-    with click.progressbar(length=1, label="simulate", hidden=quiet, file=click.get_text_stream(
-            "stderr")) as bar:
+    with click.progressbar(length=1, label="simulate", hidden=quiet, file=sys.stderr) as bar:
         def on_frame(done, total):
             bar.length = total
             bar.update(done - bar.pos)
