@@ -91,7 +91,7 @@ def interleave(runners: Sequence[Runner], warmup: int, runs: int, pool_size: int
     rounds. Returns (times_ns of shape (runs, len(runners)), memory figures)."""
     total = warmup + runs
     times = np.zeros((runs, len(runners)), dtype=np.float64)
-    chunk = max(1, min(1000, total // 100))
+    chunk = max(1, min(1000, total // 25))  # ~25 progress updates, GC passes, RSS samples
     bar = _progress_bar(total, progress)
     samples: list[float] = []
     rss_after_warmup = None
@@ -146,7 +146,8 @@ def _progress_bar(total: int, enabled: bool):
         from tqdm import tqdm
     except ImportError:  # tqdm is in the train extra; the runtime image may lack it
         return None
-    return tqdm(total=total, desc="bench", unit="round", file=sys.stderr, leave=False)
+    return tqdm(total=total, desc="bench", unit="round", file=sys.stderr, leave=False,
+                mininterval=1.0)
 
 
 # --------------------------------------------------------------------------- inputs

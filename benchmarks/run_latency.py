@@ -1,0 +1,241 @@
+"""The latency comparison a user makes before choosing a runtime, from a fresh run.
+
+    .venv/bin/python benchmarks/run_latency.py [--runs 2000] [--soak 100000] [--sim-frames 100]
+
+1. trains the default architecture briefly on the synthetic recording (or uses --run/--data),
+   recording the training throughput;
+2. exports FP32 + INT8 window and streaming models (`edgetraj.export.export_run`);
+3. runs, interleaved round by round on 2 pinned cores with real frames of the recording:
+   ORT FP32, ORT INT8, OpenVINO on the same FP32 ONNX (extra `bench`; skipped with a note
+   where it is not installed), streaming FP32 and INT8 (one new frame), torch eager FP32;
+4. optionally soaks the INT8 model (--soak N runs) for RSS growth after warm-up, and times the
+   simulator (--sim-frames, needs SUMO);
+5. writes benchmarks/results/latency.md and latency.json with the command and the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime as dt
+import io
+import platform
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import _fixtures  # noqa: E402
+
+from edgetraj.atomic import write_json, write_text  # noqa: E402
+
+# The export issue's goals, as (label, numerator, denominator, limit).
+GOALS = [
+    ("INT8 window p50 <= 0.4x ORT FP32 p50", "ort_int8", "ort_fp32", 0.4),
+    ("INT8 window p50 <= 0.9x OpenVINO (default precision) on the FP32 model", "ort_int8",
+     "openvino_fp32", 0.9),
+    ("streaming INT8 step p50 <= 0.25x INT8 window p50", "stream_int8", "ort_int8", 0.25),
+]
+
+
+def training_figures(run: Path, seconds: float, summary: dict) -> dict:
+    rows = list(csv.DictReader(io.StringIO((run / "metrics.csv").read_text())))
+    n_train = summary["windows"]["train"]
+    last = float(rows[-1]["seconds"])
+    return {"windows_train": n_train, "epochs": len(rows), "total_s": round(seconds, 2),
+            "last_epoch_s": last, "windows_per_s_last_epoch": round(n_train / last, 1),
+            "note": "epoch time includes the validation pass; default architecture, batch "
+                    f"{summary.get('batch_size', 16)}, torch threads 2"}
+
+
+def simulator_figures(work: Path, frames: int) -> dict:
+    try:
+        import libsumo  # noqa: F401
+
+        from edgetraj.sim import simulate
+    except ImportError as e:
+        return {"skipped": f"SUMO/libsumo not available ({e})"}
+    t0 = time.perf_counter()
+    s = simulate(work / "sim", level=1, seed=0, frames=frames)
+    total = time.perf_counter() - t0
+    timings = s.get("timings", {})
+    return {"frames": frames, "total_s": round(total, 2),
+            "frames_per_s": round(frames / total, 2),
+            "simulate_and_render_s": round(timings.get("simulate_and_render_s", float("nan")), 2),
+            "note": "Level 1, 800x600 frames, includes SUMO start-up and the static map"}
+
+
+def _by_role(result: dict) -> dict:
+    roles = {}
+    for m in result["models"]:
+        k, p = m["kind"], m.get("precision")
+        role = {("onnxruntime", "fp32"): "ort_fp32", ("onnxruntime", "int8"): "ort_int8",
+                ("openvino", "fp32"): "openvino_fp32", ("streaming", "fp32"): "stream_fp32",
+                ("streaming", "int8"): "stream_int8", ("torch", "fp32"): "torch_fp32"}.get((k, p))
+        if role:
+            roles[role] = m
+    return roles
+
+
+def goals(result: dict, export: dict) -> list[dict]:
+    roles, out = _by_role(result), []
+    for label, num, den, limit in GOALS:
+        if num in roles and den in roles:
+            v = roles[num]["p50_ms"] / roles[den]["p50_ms"]
+            out.append({"goal": label, "value": round(v, 3), "limit": limit, "met": v <= limit})
+        else:
+            out.append({"goal": label, "value": None, "limit": limit, "met": None})
+    size = export.get("size_ratio_int8_fp32")
+    out.append({"goal": "model.int8.onnx <= 0.3x the bytes of model.fp32.onnx",
+                "value": size, "limit": 0.3, "met": None if size is None else size <= 0.3})
+    return out
+
+
+def markdown(report: dict) -> str:
+    from edgetraj.bench import format_markdown
+
+    r = report["bench"]
+    lines = [
+        "# Latency: ORT FP32 / INT8, OpenVINO, streaming, torch eager", "",
+        f"Made by `{report['command']}` on {report['date']} (edgetraj {report['edgetraj']}, "
+        f"commit {report['commit']}).", "",
+        f"Machine: {r['environment']['cpu']['model']}, {r['environment']['machine_cores']} "
+        f"cores, {report['machine']}. Load average (1 min) before the bench "
+        f"{report['load_before']}, after {r['environment']['load_average_1m']}: the machine "
+        f"was shared with other work when these figures were taken, so absolute times are "
+        f"noisy; the ratios (interleaved rounds) are the figures to compare.", "",
+        f"Model: default architecture ({report['model']}), trained "
+        f"{report['training'].get('epochs', '?')} epoch(s) on {report['data']}; batch 1, "
+        f"inputs are real frames of that recording. Exported with "
+        f"`export_run(..., int8=True, streaming=True, calib_samples=16)`.", "",
+        "## Side by side (interleaved round by round)", "", format_markdown(r), "",
+        "## Goals of the export issue", "", "| goal | value | limit | met |",
+        "|---|---:|---:|---|",
+    ]
+    for g in report["goals"]:
+        v = "-" if g["value"] is None else f"{g['value']:.3f}"
+        met = "n/a" if g["met"] is None else ("yes" if g["met"] else "**no**")
+        lines.append(f"| {g['goal']} | {v} | {g['limit']} | {met} |")
+    soak = report.get("soak")
+    lines += ["", "## Soak (INT8 window model)", ""]
+    if soak:
+        m = soak["memory"]
+        lines.append(f"`edgetraj bench model.int8.onnx --runs {soak['runs']}`-equivalent: "
+                     f"RSS after warm-up {m['rss_after_warmup_mb']} MB, at the end "
+                     f"{m['rss_end_mb']} MB (growth {m['rss_growth_after_warmup_mb']:+.1f} MB, "
+                     f"max after warm-up {m['rss_max_after_warmup_mb']} MB over "
+                     f"{m['rss_samples']} samples); p50 {soak['p50_ms']:.3f} ms, p99 "
+                     f"{soak['p99_ms']:.3f} ms.")
+    else:
+        lines.append("not run (pass --soak N)")
+    t, s = report["training"], report["simulator"]
+    lines += ["", "## Training and simulator throughput", ""]
+    if "windows_per_s_last_epoch" in t:
+        lines.append(f"- training: {t['windows_per_s_last_epoch']} windows/s (last epoch "
+                     f"{t['last_epoch_s']} s for {t['windows_train']} windows; {t['note']})")
+    else:
+        lines.append(f"- training: {t.get('skipped', 'not measured')}")
+    if "frames_per_s" in s:
+        lines.append(f"- simulator: {s['frames_per_s']} frames/s ({s['frames']} frames in "
+                     f"{s['total_s']} s; {s['note']})")
+    else:
+        lines.append(f"- simulator: {s.get('skipped', 'not measured')}")
+    lines += ["", "Reproduce: the command above from the repository root with the `bench` "
+              "extra installed (`pip install -c constraints.txt -e '.[bench]'`) for OpenVINO.",
+              ""]
+    return "\n".join(lines)
+
+
+def _commit() -> str:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, cwd=_fixtures.ROOT, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", type=Path, help="use this run folder instead of training one")
+    ap.add_argument("--data", type=Path, help="recording (default: the synthetic drive)")
+    ap.add_argument("--runs", type=int, default=2000)
+    ap.add_argument("--warmup", type=int, default=100)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--soak", type=int, default=0, help="INT8 soak runs (e.g. 100000)")
+    ap.add_argument("--sim-frames", type=int, default=0, help="time the simulator (0: skip)")
+    ap.add_argument("--out", type=Path, default=_fixtures.ROOT / "benchmarks" / "results")
+    args = ap.parse_args(argv)
+
+    import os
+
+    from edgetraj import __version__
+    from edgetraj.bench import format_table, run_bench
+
+    command = "python benchmarks/run_latency.py " + " ".join(shlex.quote(a) for a in
+                                                             (argv or sys.argv[1:]))
+    load_before = round(os.getloadavg()[0], 2)
+    with tempfile.TemporaryDirectory(prefix="edgetraj-latency-") as tmp:
+        work = Path(tmp)
+        rec = args.data or _fixtures.synthetic_recording(work / "rec")
+        if args.run:
+            run, training = args.run, {"skipped": f"used the existing run {args.run}"}
+        else:
+            print("run_latency: training ...", file=sys.stderr, flush=True)
+            run, fig = _fixtures.fresh_run(work, rec, [f"train.epochs={args.epochs}"])
+            training = training_figures(run, fig["seconds"], fig["summary"])
+        print("run_latency: exporting ...", file=sys.stderr, flush=True)
+        exp = _fixtures.fresh_export(run, work / "export")
+        e = work / "export"
+        print("run_latency: benchmarking ...", file=sys.stderr, flush=True)
+        r = run_bench([e / "model.fp32.onnx", e / "model.int8.onnx"], threads=args.threads,
+                      warmup=args.warmup, runs=args.runs, data=rec,
+                      openvino=[e / "model.fp32.onnx"],
+                      streaming=[(e / "encoder.fp32.onnx", e / "temporal.fp32.onnx"),
+                                 (e / "encoder.int8.onnx", e / "temporal.int8.onnx")],
+                      torch_run=run, progress=True)
+        print(format_table(r), flush=True)
+        soak = None
+        if args.soak:
+            print(f"run_latency: soak, {args.soak} runs ...", file=sys.stderr, flush=True)
+            s = run_bench([e / "model.int8.onnx"], threads=args.threads, warmup=args.warmup,
+                          runs=args.soak, progress=True)
+            soak = {"runs": args.soak, "memory": s["memory"],
+                    **{k: s["models"][0][k] for k in ("p50_ms", "p90_ms", "p99_ms")}}
+        sim = simulator_figures(work, args.sim_frames) if args.sim_frames else \
+            {"skipped": "not run (pass --sim-frames N)"}
+        cfg = exp["config"]["model"]
+        report = {
+            "command": command, "date": dt.datetime.now(dt.timezone.utc).strftime(
+                "%Y-%m-%d %H:%M UTC"), "edgetraj": __version__, "commit": _commit(),
+            "machine": f"{platform.system()} {platform.machine()}, python "
+                       f"{platform.python_version()}",
+            "load_before": load_before,
+            "data": "the synthetic drive of tests/conftest.py (80 frames)" if not args.data
+                    else str(args.data),
+            "model": f"stem {cfg['stem_channels']}, convs {cfg['conv_channels']}, LSTM "
+                     f"{cfg['lstm_layers']}x{cfg['lstm_hidden']}, "
+                     f"{exp['config']['data']['image_width']}x"
+                     f"{exp['config']['data']['image_height']} input, n_past "
+                     f"{exp['config']['data']['n_past']}",
+            "export": {k: exp.get(k) for k in ("status", "size_ratio_int8_fp32", "quantization",
+                                               "optimized_graph", "accuracy", "warnings")},
+            "bench": r, "goals": goals(r, exp), "soak": soak, "training": training,
+            "simulator": sim,
+        }
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_json(args.out / "latency.json", report)
+    write_text(args.out / "latency.md", markdown(report))
+    print(f"run_latency: wrote {args.out / 'latency.md'} and latency.json", file=sys.stderr)
+    for g in report["goals"]:
+        print(f"goal: {g['goal']}: {g['value']} (limit {g['limit']}, met {g['met']})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
