@@ -85,6 +85,22 @@ def test_matmul_gemm_and_pool_rules(tmp_path):
     assert c.params == 12 * 150 + 12 + 4 * 5  # the int64 shape is not a parameter
 
 
+@pytest.mark.parametrize("equation, shapes, macs", [
+    ("bij,bjk->bik", ([2, 3, 4], [2, 4, 5]), 2 * 3 * 4 * 5),
+    ("...ij,...jk->...ik", ([2, 3, 4], [2, 4, 5]), 2 * 3 * 4 * 5),
+    ("ij,jk,kl->il", ([3, 4], [4, 5], [5, 6]), 3 * 4 * 5 + 3 * 5 * 6),
+    ("...ij,...jk->...ik", ([3, 4], [7, 2, 4, 5]), 7 * 2 * 3 * 4 * 5),
+    ("ij->ji", ([3, 4],), 0),
+])
+def test_einsum(tmp_path, equation, shapes, macs):
+    names = [f"x{k}" for k in range(len(shapes))]
+    ins = [helper.make_tensor_value_info(n, F, s) for n, s in zip(names, shapes, strict=True)]
+    y = helper.make_tensor_value_info("y", F, None)
+    path = _save(tmp_path / "m.onnx", [helper.make_node("Einsum", names, ["y"],
+                                                        equation=equation)], ins, [y])
+    assert count_model(path).total_macs == macs
+
+
 def test_every_handler_is_small_and_registered():
     for op in ("Conv", "QLinearConv", "ConvInteger", "Gemm", "QGemm", "MatMul",
                "QLinearMatMul", "MatMulInteger", "DynamicQuantizeMatMul", "LSTM",

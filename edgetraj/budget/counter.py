@@ -428,6 +428,45 @@ def _recurrent(ctx: Ctx, gates: int, ew_per_h_bias: int, ew_per_h: int, w_input_
     return Cost(macs, ew, kind, canonical, precision, slots)
 
 
+def _einsum_terms(ctx: Ctx) -> tuple[list[str], str, dict[str, int]]:
+    """Operand label strings, output labels and label sizes; '...' becomes one label per
+    broadcast dimension (digits, which letters never are)."""
+    eq = ctx.attr("equation").replace(" ", "")
+    lhs, _, rhs = eq.partition("->")
+    terms = lhs.split(",")
+    sizes: dict[str, int] = {}
+    out_terms = []
+    n_ell = max([len(ctx.in_shape(k)) - (len(t) - 3) for k, t in enumerate(terms)
+                 if "..." in t] or [0])
+    for k, t in enumerate(terms):
+        shape = ctx.in_shape(k)
+        if "..." in t:  # broadcast dimensions align from the right
+            n = len(shape) - (len(t) - 3)
+            t = t.replace("...", "".join(str(d) for d in range(n_ell - n, n_ell)))
+        for label, d in zip(t, shape, strict=True):
+            sizes[label] = max(sizes.get(label, 1), d)
+        out_terms.append(t)
+    if not rhs and "->" not in eq:  # implicit output: labels seen once, in order
+        rhs = "".join(sorted(c for c in sizes if lhs.count(c) == 1 and c.isalpha()))
+        rhs = "".join(str(d) for d in range(n_ell)) + rhs
+    rhs = rhs.replace("...", "".join(str(d) for d in range(n_ell)))
+    return out_terms, rhs, sizes
+
+
+@handles("Einsum")  # contracted pairwise left to right: each step multiplies every label
+def _einsum(ctx):
+    terms, rhs, sizes = _einsum_terms(ctx)
+    if len(terms) == 1:  # a transpose, diagonal or reduction: no multiplies
+        return Cost(0, math.prod(ctx.in_shape(0)), None, "Einsum", None, ())
+    macs, acc = 0, terms[0]
+    for k in range(1, len(terms)):
+        later = set(rhs).union(*terms[k + 1:])
+        labels = set(acc) | set(terms[k])
+        macs += math.prod(sizes[c] for c in labels)
+        acc = "".join(c for c in sorted(labels) if c in later)
+    return Cost(macs, 0, "matmul", "MatMul", None, tuple(range(len(terms))))
+
+
 # LSTM per step and unit: 4 adds of W*x + R*h, 8 bias adds (Wb + Rb), 4 activations
 # (3 sigmoid + tanh), c = f*c + i*g (3), h = o*tanh(c) (2): 13 + 8 with biases.
 @handles("LSTM")  # X [seq, batch, in], W [dirs, 4H, in], R [dirs, 4H, H], B [dirs, 8H]
