@@ -23,6 +23,8 @@ conv should be a fused int8 kernel.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import platform
 from collections import Counter
@@ -126,14 +128,18 @@ def quantize_model(fp32_path: Path, out_path: Path, inputs: dict[str, np.ndarray
     pre = work / f"{fp32_path.stem}.pre.onnx"
     quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=False)
     qdq = work / f"{fp32_path.stem}.qdq.onnx"
-    quantize_static(
-        str(pre), str(qdq), ArrayReader(inputs), quant_format=QuantFormat.QDQ,
-        nodes_to_exclude=output_layers(onnx.load(str(pre))),
-        op_types_to_quantize=OP_TYPES, per_channel=per_channel, reduce_range=reduce_range,
-        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-        calibrate_method=_method(calibration),
-        extra_options={"ActivationSymmetric": False, "WeightSymmetric": True,
-                       "CalibMovingAverage": False})
+    cache = None
+    with contextlib.redirect_stdout(io.StringIO()):  # ORT's calibrators print progress
+        if calibration == "entropy":
+            cache = _entropy_ranges(pre, inputs, work / f"{fp32_path.stem}.entropy.json")
+        quantize_static(
+            str(pre), str(qdq), ArrayReader(inputs), quant_format=QuantFormat.QDQ,
+            nodes_to_exclude=output_layers(onnx.load(str(pre))),
+            op_types_to_quantize=OP_TYPES, per_channel=per_channel, reduce_range=reduce_range,
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+            calibrate_method=_method(calibration), calibration_cache_path=cache,
+            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True,
+                           "CalibMovingAverage": False})
     model = onnx.load(str(qdq))
     if lstm == "dynamic" and any(n.op_type == "LSTM" for n in model.graph.node):
         dyn = work / f"{fp32_path.stem}.dyn.onnx"
@@ -171,6 +177,23 @@ def output_layers(model) -> list[str]:
         elif n.op_type in passthrough:
             todo += [i for i in n.input if i in producer]
     return names
+
+
+def _entropy_ranges(pre: Path, inputs: dict[str, np.ndarray], cache: Path) -> Path:
+    """Entropy calibration with a real search. quantize_static builds its EntropyCalibrater
+    with 128 histogram bins for 128 quantized bins, so the only candidate threshold is the
+    full range and 'entropy' silently equals MinMax; here the histogram has 2048 bins and
+    the ranges go to quantize_static through its calibration cache."""
+    from onnxruntime.quantization import CalibrationMethod, create_calibrator
+    from onnxruntime.quantization.calibrate import save_tensors_data
+
+    calibrator = create_calibrator(
+        pre, OP_TYPES, augmented_model_path=str(cache.with_suffix(".augmented.onnx")),
+        calibrate_method=CalibrationMethod.Entropy,
+        extra_options={"symmetric": False, "num_bins": 2048, "num_quantized_bins": 128})
+    calibrator.collect_data(ArrayReader(inputs))
+    save_tensors_data(calibrator.compute_data(), cache)
+    return cache
 
 
 def uint8_input_dq(model) -> int:
