@@ -112,7 +112,7 @@ def interleave(runners: Sequence[Runner], warmup: int, runs: int, pool_size: int
                     t1 = clock()
                     if row >= 0:
                         times[row, j] = t1 - t0
-            gc.collect()
+            gc.collect(1)  # young generations only: a full pass costs ~0.1 s with torch loaded
             if end == warmup:
                 rss_after_warmup = current_rss_mb()
             elif end > warmup:
