@@ -161,8 +161,8 @@ def budget_cmd(model, device, fps, batch, dims, as_json, per_layer, streaming, a
               help="Relative INT8-vs-FP32 test ADE increase allowed (0.02 = 2 %); else exit 1.")
 @click.option("--streaming/--no-streaming", default=True, show_default=True,
               help="Also write encoder.* and temporal.* for frame-by-frame inference.")
-@click.option("--lstm", type=click.Choice(["fp32", "dynamic"]), default="fp32",
-              show_default=True, help="INT8 models: keep the LSTM FP32 or DynamicQuantizeLSTM.")
+@click.option("--lstm", type=click.Choice(["dynamic", "fp32"]), default="dynamic",
+              show_default=True, help="INT8 models: DynamicQuantizeLSTM or keep the LSTM FP32.")
 @click.option("--json", "as_json", is_flag=True)
 def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
            max_ade_increase, streaming, lstm, as_json):

@@ -214,7 +214,7 @@ def _versions() -> dict:
 
 def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samples: int = 128,
                calibration: str = "minmax", per_channel: bool = True,
-               max_ade_increase: float = 0.02, streaming: bool = True, *, lstm: str = "fp32",
+               max_ade_increase: float = 0.02, streaming: bool = True, *, lstm: str = "dynamic",
                threads: int = 2, log=None) -> dict:
     """Export a run folder; returns the content of export.json.
 

@@ -13,8 +13,8 @@ The recipe (measured before any code was written; see docs/export.md):
   quantization puts in front of the stem conv is replaced by a DequantizeLinear of the raw
   uint8 pixels (scale 1, zero point 0: exact), so ORT fuses the stem into a QLinearConv fed
   by the input tensor directly and nothing float runs before it;
-- the LSTM: static QDQ never quantizes it; `lstm="fp32"` (default) keeps it FP32,
-  `lstm="dynamic"` makes it a DynamicQuantizeLSTM (int8 weights). See LSTM_CHOICES.
+- the LSTM: static QDQ never quantizes it; `lstm="dynamic"` (default) makes it a
+  DynamicQuantizeLSTM (int8 weights), `lstm="fp32"` keeps it float. See LSTM_CHOICES.
 
 `check_optimized_graph` loads the quantized model the way the runtime does (graph
 optimisation ALL) with `optimized_model_filepath` and reports what ORT actually runs: every
@@ -39,9 +39,13 @@ CALIBRATIONS = ("minmax", "entropy", "percentile")
 # becomes the conv's output range (no DQ -> Q requantize left between them).
 OP_TYPES = ["Conv", "Gemm", "MatMul", "Relu", "Flatten"]
 LSTM_CHOICES = {
-    "fp32": "kept FP32: static QDQ cannot quantize an LSTM, it is ~1-2 % of the window's MACs, "
-            "and float keeps its recurrent state exact (no accuracy risk for no speed gain)",
-    "dynamic": "DynamicQuantizeLSTM: int8 weights (4x smaller), activations quantized per call",
+    "dynamic": "DynamicQuantizeLSTM (int8 weights, activations quantized per call): static QDQ "
+               "cannot quantize an LSTM; the LSTM holds ~20 % of the parameters, so this takes "
+               "the window file from ~0.40x to ~0.26x of FP32 (goal <= 0.3x) and the temporal "
+               "head from ~1.05x to ~0.83x of FP32 time, for no measurable ADE change "
+               "(+0.03 % either way on a Level-1 test split); the accuracy gate guards it",
+    "fp32": "kept FP32 (standard ONNX LSTM, no contrib op): ~1-2 % of the window's MACs, the "
+            "recurrent state stays exact; costs file size (window ~0.40x of FP32)",
 }
 # CPU flags that decide the int8 recipe (recorded in export.json).
 RELEVANT_FLAGS = ("sse4_1", "avx2", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni",
@@ -116,7 +120,7 @@ def _method(calibration: str):
 
 def quantize_model(fp32_path: Path, out_path: Path, inputs: dict[str, np.ndarray],
                    work: Path, calibration: str = "minmax", per_channel: bool = True,
-                   reduce_range: bool = False, lstm: str = "fp32"):
+                   reduce_range: bool = False, lstm: str = "dynamic"):
     """FP32 ONNX file -> INT8 QDQ ONNX ModelProto (also written to `out_path`)."""
     import onnx
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_dynamic, quantize_static

@@ -41,7 +41,10 @@ def test_all_files_and_report(exported_dir):
     assert r["quantization"]["activation_type"] == "uint8"
     assert r["quantization"]["weight_type"] == "int8"
     assert set(r["cpu"]["flags"]) <= set(open("/proc/cpuinfo").read().split())
-    assert r["quantization"]["lstm"]["precision"] in ("fp32", "int8-dynamic")
+    assert r["quantization"]["lstm"]["precision"] == "int8-dynamic"  # the default
+    for m in ("model", "temporal"):
+        assert r["files"][f"{m}.int8.onnx"]["nodes"]["com.microsoft.DynamicQuantizeLSTM"] == 2
+        assert "LSTM" not in r["files"][f"{m}.int8.onnx"]["nodes"]
     assert r["quantization"]["calib_samples"] == 16
     assert len(r["quantization"]["calib_data_sha256"]) == 64
     # every conv of the int8 models is a fused int8 kernel in ORT's optimized graph
@@ -230,12 +233,12 @@ def test_odometry_models_take_a_second_input(synthetic_recording, tmp_path):
     train([synthetic_recording], run, tiny_config("model.odometry=true", "train.epochs=1"),
           progress=False, log=lambda m: None)
     out = tmp_path / "exp"
-    r = export_run(run, out, int8=True, streaming=True, calib_samples=4, lstm="dynamic")
+    r = export_run(run, out, int8=True, streaming=True, calib_samples=4, lstm="fp32")
     assert r["status"] == "ok", r["failure"]
     assert r["parity"]["torch_vs_fp32_batch3_max_abs_m"] < 1e-4
     assert r["parity"]["streaming_vs_window_fp32_max_abs_m"] < 1e-5
-    assert r["quantization"]["lstm"]["precision"] == "int8-dynamic"
-    assert "com.microsoft.DynamicQuantizeLSTM" in r["files"]["temporal.int8.onnx"]["nodes"]
+    assert r["quantization"]["lstm"]["precision"] == "fp32"
+    assert r["files"]["temporal.int8.onnx"]["nodes"]["LSTM"] == 2
     for name in ("model.int8.onnx", "temporal.fp32.onnx"):
         s = _session(out / name)
         assert [i.name for i in s.get_inputs()][1] == "odometry"
