@@ -261,6 +261,16 @@ def test_a_failed_run_leaves_nothing(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["bad.osm"]
 
 
+def test_an_interrupted_run_leaves_nothing(tmp_path):
+    def give_up(done, total):
+        if done == 10:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        simulate(tmp_path / "rec", frames=50, image_size=SMALL, on_frame=give_up)
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.parametrize("kwargs, match", [
     (dict(frame_interval=0.25), "multiple"),
     (dict(frames=1), "at least 2"),

@@ -266,6 +266,7 @@ class TrafficRun:
         proc = ctx.Process(target=_child_main, args=(child, self.cfg), daemon=True)
         proc.start()
         child.close()
+        done = False
         try:
             while True:
                 try:
@@ -277,14 +278,17 @@ class TrafficRun:
                     yield from payload
                 elif kind == "done":
                     self.trace, self.summary = payload
+                    done = True
                     break
                 else:
                     raise EdgetrajError(f"simulation: {payload}")
         finally:
             parent.close()
+            if not done:  # the consumer gave up (an error, ctrl-C): stop SUMO now
+                proc.terminate()
             proc.join(timeout=10)
             if proc.is_alive():
-                proc.terminate()
+                proc.kill()
                 proc.join()
 
 
@@ -294,9 +298,6 @@ def _sumo_args(cfg: TrafficConfig) -> list[str]:
         "--step-length", str(STEP_S),
         "--seed", str(int(cfg.seed) % 2**31),
         "--time-to-teleport", "-1",          # a stuck car waits, it never jumps
-        # ... and a gridlock at a junction (cars waiting for each other in a circle, seen on
-        # small OSM loops) dissolves: after 10 s a car ignores the one blocking the junction
-        "--ignore-junction-blocker", "10",
         "--lanechange.duration", "3",        # lane changes take 3 s, not one step
         "--collision.action", "warn",
         "--ignore-route-errors", "true",

@@ -1,0 +1,127 @@
+"""The simulator's parts on inputs the tests make: sensors on a known path, tags on a made-up
+frame, and the renderer's geometry against edgetraj.camera (what every overlay uses)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from edgetraj.camera import PX_PER_M, ego_to_pixel, px_per_m_at_height
+from edgetraj.sim import sensors, tags
+from edgetraj.sim.traffic import Frame
+
+
+def _circle_trace(v=8.0, r=30.0, n=400, dt=0.1, ccw=True):
+    t = np.arange(n) * dt
+    a, sign = v * t / r, (1 if ccw else -1)
+    x, y = r * np.sin(a), sign * r * (1 - np.cos(a))
+    return {"t": t, "x": x, "y": y, "heading": sign * a, "s": v * t}
+
+
+@pytest.mark.parametrize("ccw", [True, False])
+def test_sensors_on_a_circle_read_v2_over_r_with_carla_signs(ccw):
+    v, r = 8.0, 30.0
+    steps = np.arange(50, 350, 5)
+    cols = sensors.sensor_columns(_circle_trace(v, r, ccw=ccw), steps, 0.1)
+    sign = 1 if ccw else -1  # left turn (CCW) reads negative in CARLA's convention
+    assert cols["speed_vehicle"] == pytest.approx(np.full(len(steps), v * 3.6), rel=1e-3)
+    assert cols["gyr_Z"] == pytest.approx(np.full(len(steps), -sign * v / r), rel=1e-3)
+    assert cols["imu_Y"] == pytest.approx(np.full(len(steps), -sign * v * v / r), rel=1e-3)
+    assert cols["imu_X"] == pytest.approx(np.zeros(len(steps)), abs=1e-6)
+    assert cols["imu_Z"] == pytest.approx(np.full(len(steps), 9.81))
+    wheel = math.atan(sensors.WHEELBASE_M / r)
+    assert cols["steering_angle"] == pytest.approx(
+        np.full(len(steps), -sign * wheel / math.radians(sensors.MAX_WHEEL_ANGLE_DEG)), rel=1e-3)
+
+
+def test_sensors_on_a_straight_read_the_acceleration_and_hold_steering_when_standing():
+    dt, n, acc = 0.1, 300, 1.5
+    t = np.arange(n) * dt
+    v = np.minimum(acc * t, 8.0)
+    x = np.concatenate([[0], np.cumsum(v[1:] * dt)])
+    trace = {"t": t, "x": x, "y": np.zeros(n), "heading": np.zeros(n), "s": x}
+    cols = sensors.sensor_columns(trace, np.array([20, 30, 40, 200]), dt)
+    assert cols["imu_X"][:3] == pytest.approx([acc] * 3, rel=0.02)
+    assert cols["imu_X"][3] == pytest.approx(0.0, abs=1e-6)
+    assert np.all(cols["steering_angle"] == 0) and np.all(cols["gyr_Z"] == 0)
+
+
+def _frame(persons=(), vehicles=(), ego=(0.0, 0.0, 0.0, 0.0), gap=math.inf):
+    return Frame(step=0, time_s=0.0, ego=np.array(ego, dtype=float), leader_gap_m=gap,
+                 vehicles=np.array(vehicles, dtype=float).reshape(-1, 9),
+                 vehicle_ids=[f"v{i}" for i in range(len(vehicles))],
+                 persons=np.array(persons, dtype=float).reshape(-1, 4),
+                 person_ids=[f"p{i}" for i in range(len(persons))])
+
+
+def test_tags_of_made_up_frames():
+    # heading north (pi/2): "ahead" is +y in the world
+    north = (0.0, 0.0, math.pi / 2, 0.0)
+    on_zebra_ahead = [(1.0, 12.0, 0.0, 1.0)]
+    assert tags.frame_tags(_frame(on_zebra_ahead, ego=north), 0.0, 0.0, 0.0) == {
+        "ped_on_crossing_ahead", "stopping_for_pedestrian", "stopped"}
+    # behind the ego, or on the sidewalk: not ahead
+    assert tags.frame_tags(_frame([(1.0, -12.0, 0.0, 1.0)], ego=north), 8.0, 0.0, 0.0) == {
+        "cruising"}
+    assert tags.frame_tags(_frame([(1.0, 12.0, 0.0, 0.0)], ego=north), 8.0, 0.0, 0.0) == {
+        "cruising"}
+    # a car in front is what the ego waits for: not stopping for the pedestrian
+    assert "stopping_for_pedestrian" not in tags.frame_tags(
+        _frame(on_zebra_ahead, ego=north, gap=4.0), 0.0, 0.0, 0.0)
+    # a faster car level with the ego on the left lane overtakes it; a slower one is overtaken
+    fast = [(-3.2, 1.0, math.pi / 2, 4.5, 1.8, 1.5, 10.0, 0, 0)]
+    slow = [(-3.2, 1.0, math.pi / 2, 4.5, 1.8, 1.5, 4.0, 0, 0)]
+    oncoming = [(-3.2, 1.0, -math.pi / 2, 4.5, 1.8, 1.5, 10.0, 0, 0)]
+    assert tags.frame_tags(_frame(vehicles=fast, ego=north), 8.0, 0.0, 0.0) == {"overtaken"}
+    assert tags.frame_tags(_frame(vehicles=slow, ego=north), 8.0, 0.0, 0.0) == {"overtaking"}
+    assert tags.frame_tags(_frame(vehicles=oncoming, ego=north), 8.0, 0.0, 0.0) == {"cruising"}
+    assert tags.frame_tags(_frame(), 8.0, -1.0, math.radians(10)) == {"braking", "bend"}
+
+
+@pytest.fixture(scope="module")
+def ring_map(tmp_path_factory):
+    pytest.importorskip("sumolib")
+    from edgetraj.sim.bev_renderer import StaticMap
+    from edgetraj.sim.network import build_network
+
+    info = build_network(tmp_path_factory.mktemp("net"))
+    return StaticMap(info.net_file)
+
+
+@pytest.mark.parametrize("heading_deg", [0.0, 37.0, -120.0])
+def test_renderer_maps_the_world_exactly_as_the_camera_model(ring_map, heading_deg):
+    from edgetraj.sim.bev_renderer import Renderer
+
+    st = ring_map
+    assert st.scale == pytest.approx(PX_PER_M)
+    rng = np.random.default_rng(0)
+    ego = np.array([100.0, 50.0, math.radians(heading_deg), 0.0])  # on the ring, near SZ
+    # a vehicle 8 m ahead and 3.2 m to the left, same heading, roof at 1.5 m
+    c, s = math.cos(ego[2]), math.sin(ego[2])
+    vx, vy = ego[0] + 8 * c - 3.2 * s, ego[1] + 8 * s + 3.2 * c
+    frame = _frame(vehicles=[(vx, vy, ego[2], 4.5, 1.8, 1.5, 0, 0, 3)], ego=ego)
+    img = Renderer(st).render(frame)
+    # the static ground: world points land where camera.ego_to_pixel says
+    pts = rng.uniform([-14, -10], [14, 10], (400, 2))
+    world = np.stack([ego[0] + c * pts[:, 0] - s * pts[:, 1],
+                      ego[1] + s * pts[:, 0] + c * pts[:, 1]], axis=1)
+    uv = np.round(ego_to_pixel(pts)).astype(int)
+    UV = np.round(st.to_px(world)).astype(int)
+    same = np.all(img[uv[:, 1], uv[:, 0]].astype(int) - st.image[UV[:, 1], UV[:, 0]] == 0,
+                  axis=1)
+    far_from_car = np.hypot(pts[:, 0] - 8, pts[:, 1] - 3.2) > 4
+    far_from_ego = np.hypot(*pts.T) > 3.5
+    keep = far_from_car & far_from_ego
+    assert same[keep].mean() > 0.93  # the rest are anti-aliased edges
+    # the vehicle (kind 3: a bus colour) spans exactly its box at roof height (pinhole scale)
+    mask = np.all(img.astype(int) == (30, 170, 235), axis=2)
+    vs, us = np.nonzero(mask)
+    assert len(us) > 200
+    cu, cv = ego_to_pixel(np.array([8.0, 3.2]), z_m=1.5)
+    k = px_per_m_at_height(1.5)
+    assert us.min() == pytest.approx(cu - 2.25 * k, abs=2.5)
+    assert us.max() == pytest.approx(cu + 2.25 * k, abs=2.5)
+    assert vs.min() == pytest.approx(cv - 0.9 * k, abs=2.5)
+    assert vs.max() == pytest.approx(cv + 0.9 * k, abs=2.5)
