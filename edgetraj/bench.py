@@ -485,8 +485,7 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
     n_sessions = len(models) + 2 * len(pairs)
     if spinning is None:
         spinning = n_sessions == 1 and not openvino and not torch_run
-    before = os.sched_getaffinity(0)
-    os.sched_setaffinity(0, cores)
+    before = _pin_process(cores)
     pool = InputPool(batch, data)
     skipped = []
     try:
@@ -503,9 +502,10 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
         if torch_run is not None:
             runners.append(torch_runner(torch_run, threads, batch, pool))
         _unique_names(runners)
+        pinned = _threads_on(cores)  # after the runtimes made their pools: all on our cores?
         times, memory = interleave(runners, warmup, runs, pool.size, progress)
     finally:
-        os.sched_setaffinity(0, before)
+        _restore_affinity(before)
     stats = [latency_stats(times[:, j], batch) for j in range(len(runners))]
     results = [{"name": r.name, "kind": r.kind, **r.info, **s,
                 "ratio_p50": s["p50_ms"] / stats[0]["p50_ms"],
@@ -520,8 +520,44 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
                      "inputs": inputs, "ort_spinning": bool(spinning),
                      "gc": "paused while timing, collected between chunks"},
         "memory": memory,
-        "environment": environment(cores, threads),
+        "environment": {**environment(cores, threads), **pinned},
     }
+
+
+def _tids() -> list[int]:
+    return [int(t) for t in os.listdir("/proc/self/task")]
+
+
+def _pin_process(cores: list[int]) -> dict[int, set]:
+    """Pin every thread of the process (not just the caller: a torch or BLAS pool made
+    earlier would stay free) to `cores`; new threads inherit it. Returns what to restore."""
+    before = {}
+    for tid in _tids():
+        try:
+            before[tid] = os.sched_getaffinity(tid)
+            os.sched_setaffinity(tid, cores)
+        except OSError:  # the thread ended meanwhile
+            pass
+    return before
+
+
+def _restore_affinity(before: dict[int, set]) -> None:
+    for tid, cpus in before.items():
+        try:
+            os.sched_setaffinity(tid, cpus)
+        except OSError:
+            pass
+
+
+def _threads_on(cores: list[int]) -> dict:
+    """How many of the process's threads may run only on `cores` (all of them, normally)."""
+    tids, ok = _tids(), 0
+    for tid in tids:
+        try:
+            ok += os.sched_getaffinity(tid) <= set(cores)
+        except OSError:
+            pass
+    return {"process_threads": len(tids), "threads_pinned": ok}
 
 
 def _unique_names(runners: list[Runner]) -> None:

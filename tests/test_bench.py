@@ -9,6 +9,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -186,8 +187,19 @@ def test_pinning_takes_first_allowed_cores_and_restores_affinity(models):
     before = os.sched_getaffinity(0)
     assert pin_cores(1) == sorted(before)[:1]
     assert pin_cores(len(before)) == sorted(before)
-    r = run_bench([models["model.fp32"]], threads=1, **FAST)
-    assert r["environment"]["cores_used"] == sorted(before)[:1]
+    # a thread that exists before the bench (like a torch or BLAS pool made earlier)
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait, daemon=True)
+    other.start()
+    try:
+        r = run_bench([models["model.fp32"], models["model.int8"]], threads=1, **FAST)
+        assert os.sched_getaffinity(other.native_id) == before  # restored afterwards too
+    finally:
+        stop.set()
+    env = r["environment"]
+    assert env["cores_used"] == sorted(before)[:1]
+    # every thread, the earlier one included, could run only on the chosen core while timing
+    assert env["threads_pinned"] == env["process_threads"] >= 2
     assert os.sched_getaffinity(0) == before  # the caller's process is left as it was
 
 
