@@ -174,7 +174,6 @@ def resnet(tmp_path_factory):
                         training=torch.onnx.TrainingMode.PRESERVE, do_constant_folding=False),
         # the exporter's default: BN folded into the convs
         "fp32_folded": _export(net, (x,), d / "folded.onnx", names),
-        "fp32_dynamo": _export(net, (x,), d / "dynamo.onnx", names, dynamo=True),
     }
     shape = (1, 3, 224, 224)
     for kind in ("qdq", "qoperator", "dynamic"):
@@ -212,7 +211,7 @@ def test_resnet18_graph_forms_really_differ(resnet):
     assert ("", "BatchNormalization") not in ops["fp32_folded"]
 
 
-@pytest.mark.parametrize("variant", ["fp32_folded", "fp32_dynamo", "fp32_ort_optimized"])
+@pytest.mark.parametrize("variant", ["fp32_folded", "fp32_ort_optimized"])
 def test_resnet18_folded_bn(resnet, variant):
     """BN folded into the conv leaves a bias of C for its 2C parameters: exactly 4,800 fewer
     parameters; the MACs are the same."""
@@ -244,11 +243,18 @@ def test_resnet18_batch_and_weights(resnet):
     assert q.peak_activation_bytes < 0.3 * c1.peak_activation_bytes  # uint8 activations
 
 
-def test_dynamo_export_uses_external_data(resnet):
-    """The dynamo exporter writes weights to a side file: counted without reading it."""
-    _, files = resnet
-    assert files["fp32_dynamo"].with_name("dynamo.onnx.data").is_file()
-    assert files["fp32_dynamo"].stat().st_size < 1_000_000
+@pytest.mark.slow  # the dynamo exporter takes ~10 s on ResNet-18 here
+def test_resnet18_dynamo_export_with_external_data(resnet, tmp_path):
+    """The dynamo exporter writes the weights to a side file and folds BN: counted exactly
+    without reading the weights."""
+    net, _ = resnet
+    path = _export(net, (torch.randn(2, 3, 224, 224),), tmp_path / "dynamo.onnx", ["x", "y"],
+                   dynamo=True)
+    assert path.with_name("dynamo.onnx.data").is_file() and path.stat().st_size < 1_000_000
+    c = count_model(path)
+    assert c.total_macs == RESNET18_MACS
+    assert c.macs_by_kind == {"conv": RESNET18_CONV_MACS, "matmul": RESNET18_FC_MACS}
+    assert c.params == RESNET18_PARAMS - RESNET18_BN_CHANNELS
 
 
 # --- LSTM / GRU stacks against the hand formula ---------------------------------------------
