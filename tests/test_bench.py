@@ -81,6 +81,17 @@ def odd_models(tmp_path_factory) -> dict[str, Path]:
                                                    ["b", 3, "h", "w", 3])],
         [helper.make_tensor_value_info("trajectory", TensorProto.FLOAT, ["b", 3])])
     out["symbolic_hw"] = _save(g, d / "symbolic_hw.onnx")
+    # a window model with the optional odometry input (batch, n, 2)
+    g = helper.make_graph(
+        [helper.make_node("Cast", ["frames"], ["f"], to=TensorProto.FLOAT),
+         helper.make_node("ReduceMean", ["f"], ["m"], axes=[2, 3, 4], keepdims=0),
+         helper.make_node("ReduceMean", ["odometry"], ["o"], axes=[2], keepdims=0),
+         helper.make_node("Add", ["m", "o"], ["trajectory"])],
+        "odometry", [helper.make_tensor_value_info("frames", TensorProto.UINT8,
+                                                   ["b", 3, 48, 64, 3]),
+                     helper.make_tensor_value_info("odometry", TensorProto.FLOAT, ["b", 3, 2])],
+        [helper.make_tensor_value_info("trajectory", TensorProto.FLOAT, ["b", 3])])
+    out["odometry"] = _save(g, d / "odometry.onnx")
     return out
 
 
@@ -178,6 +189,15 @@ def test_real_frames_from_a_recording(models, synthetic_recording):
     assert np.array_equal(wins[1][0], frames[2:5])
     r = run_bench([models["model.fp32"]], data=synthetic_recording, **FAST)
     assert r["settings"]["inputs"].startswith("recording")
+
+
+def test_window_model_with_odometry_input_gets_both_inputs(odd_models):
+    r = run_bench([odd_models["odometry"]], batch=3, **FAST)
+    assert r["models"][0]["input_shape"] == [3, 3, 48, 64, 3]
+    pool = InputPool(batch=3)
+    odo = pool.floats((3, 3, 2), 1)
+    assert odo[0].dtype == np.float32 and odo[0].shape == (3, 3, 2)
+    assert np.array_equal(odo[0], InputPool(batch=3).floats((3, 3, 2), 1)[0])  # fixed seed
 
 
 # --------------------------------------------------------------------------- threads, pinning
