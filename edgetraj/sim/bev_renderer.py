@@ -86,7 +86,7 @@ def _is_sidewalk(lane) -> bool:
 class StaticMap:
     """The network drawn once, north up, at the camera's ground scale (PX_PER_M)."""
 
-    def __init__(self, net_file, margin_m: float = 40.0):
+    def __init__(self, net_file, margin_m: float = 25.0):
         import sumolib
 
         net = sumolib.net.readNet(str(net_file), withInternal=True,

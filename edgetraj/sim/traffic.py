@@ -33,7 +33,7 @@ EGO_ID = "ego"
 EGO_LENGTH_M = 4.7
 EGO_WIDTH_M = 1.9
 EGO_HEIGHT_M = 1.5
-LAT_FACTOR = 0.15      # sideways speed <= 0.15 x forward speed: at most ~9 deg off the lane
+LAT_FACTOR = 0.1       # sideways speed <= 0.1 x forward speed: at most 5.7 deg off the lane
 VIEW_RADIUS_M = 35.0   # actors further than this from the ego are not in the camera's view
 _CROSSING = re.compile(r"^:.*_c\d+$")
 
@@ -340,7 +340,7 @@ class _LaneDirections:
 
     SUMO's vehicle angle follows the lateral speed of a lane change; a car that slows down
     mid-change then points across the road. We draw the lane's direction plus that offset,
-    capped at what LAT_FACTOR allows (atan 0.15 = 8.5 deg)."""
+    capped at what LAT_FACTOR allows (atan 0.1 = 5.7 deg)."""
 
     MAX_OFFSET = math.atan(LAT_FACTOR)
 
