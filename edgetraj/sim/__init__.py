@@ -40,7 +40,14 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
     level's (1000 / 5000). `image_size` other than 800x600 keeps the
     camera's field of view (for quick tests). `on_frame(done, total)` reports progress.
     """
+    import importlib.util
+
     import cv2
+
+    for mod in ("libsumo", "sumolib"):  # fail here in one line, not in the child process
+        if importlib.util.find_spec(mod) is None:
+            raise EdgetrajError(f"simulate needs SUMO ({mod} is missing): "
+                                "pip install -e '.[sim]'")
 
     from edgetraj.atomic import atomic_directory
     from edgetraj.recording import write_recording
