@@ -178,6 +178,8 @@ def test_fixed_batch_is_not_silently_rescaled(tmp_path):
     path = conv_model(tmp_path / "m.onnx", batch=1)
     assert count_model(path).total_macs == count_model(
         conv_model(tmp_path / "d.onnx", batch="N")).total_macs
+    fixed2 = count_model(conv_model(tmp_path / "two.onnx", batch=2))
+    assert fixed2.batch == 2 and fixed2.total_macs == 2 * count_model(path).total_macs
     with pytest.raises(EdgetrajError, match="--batch 2.*no symbolic batch"):
         count_model(path, batch=2)
 

@@ -781,6 +781,21 @@ def count_graph(model: onnx.ModelProto, shapes: dict, name: str = "model", batch
     return Count(name, batch, rows, wbytes, wby, peak, at, unknown_ops, unknown_sizes, opset)
 
 
+def _effective_batch(model: onnx.ModelProto, shapes: dict, batch: int) -> int:
+    """The requested batch, or the model's own when its batch is fixed at export."""
+    inits = {t.name for t in model.graph.initializer}
+    first = None
+    for i in model.graph.input:
+        if i.name in inits or not i.type.tensor_type.shape.dim:
+            continue
+        d = i.type.tensor_type.shape.dim[0]
+        if not (d.HasField("dim_value") and d.dim_value > 0):
+            return batch  # a free batch dimension: set to the requested batch
+        if first is None:
+            first = shapes.get(i.name, (0, None))[1]
+    return first[0] if first else batch
+
+
 def count_model(path: str | os.PathLike, batch: int = 1, dims: dict[str, int] | None = None,
                 allow_unknown: bool = False, max_bytes: int = DEFAULT_MAX_BYTES) -> Count:
     """Count one inference of the ONNX model at `path` at batch size `batch`."""
@@ -790,6 +805,7 @@ def count_model(path: str | os.PathLike, batch: int = 1, dims: dict[str, int] | 
     except Exception as e:  # a malformed function body
         raise EdgetrajError(f"{path}: cannot inline its local functions: {e}") from None
     shapes = infer_shapes(path, model, batch, dims)
+    batch = _effective_batch(model, shapes, batch)
     try:
         return count_graph(model, shapes, str(Path(path)), batch, allow_unknown)
     except ShapeUnknown:
