@@ -67,7 +67,8 @@ def cpu_info(path: str = "/proc/cpuinfo") -> dict:
     except OSError:
         pass
     return {"model_name": name, "machine": platform.machine(),
-            "flags": sorted(f for f in RELEVANT_FLAGS if f in flags)}
+            "flags": sorted(f for f in RELEVANT_FLAGS if f in flags),
+            "all_flags": " ".join(sorted(flags))}
 
 
 def choose_types(cpu: dict) -> dict:

@@ -158,9 +158,12 @@ def _cli(*args):
 def test_gate_fails_keeps_files_and_exits_1(trained_run, tmp_path):
     out = tmp_path / "exp"
     res = _cli("export", "--run", str(trained_run), "--out", str(out), "--int8",
-               "--no-streaming", "--calib-samples", "8", "--max-ade-increase", "-1")
+               "--no-streaming", "--calib-samples", "8", "--max-ade-increase", "-1", "--json")
     assert res.exit_code == 1, res.output
-    assert "INT8 ADE" in res.output and "FP32" in res.output
+    # stdout is the report as JSON (nothing else on it); the verdict line is on stderr
+    assert json.loads(res.stdout)["status"] == "failed"
+    (line,) = [ln for ln in res.stderr.splitlines() if ln.startswith("edgetraj: error:")]
+    assert "INT8 ADE" in line and "FP32" in line and "files kept" in line
     r = json.loads((out / "export.json").read_text())
     assert r["status"] == "failed" and not r["accuracy"]["passed"]
     assert r["accuracy"]["max_ade_increase_rel"] == -1
@@ -248,3 +251,28 @@ def test_odometry_models_take_a_second_input(synthetic_recording, tmp_path):
     # a later FP32-only export into the same folder removes the stale INT8 files
     export_run(run, out, int8=False, streaming=False)
     assert sorted(p.name for p in out.iterdir()) == ["export.json", "model.fp32.onnx"]
+
+
+def test_types_follow_cpu_flags_and_reduce_range_applies(exported_dir, trained_run, tmp_path):
+    import onnx
+    from onnx import numpy_helper
+
+    from edgetraj import quantize
+
+    vnni = quantize.choose_types({"machine": "x86_64", "flags": ["avx2", "avx512_vnni"]})
+    old = quantize.choose_types({"machine": "x86_64", "flags": ["avx2"]})
+    assert (vnni["activation_type"], vnni["weight_type"]) == ("uint8", "int8")
+    assert vnni["reduce_range"] is False and old["reduce_range"] is True
+    # the no-VNNI recipe really produces 7-bit weights
+    _, _, ds, w = _test_windows(trained_run)
+    frames = ds.frames[w.frame_idx[:4].ravel()]
+    out = tmp_path / "enc.int8.onnx"
+    quantize.quantize_model(exported_dir / "encoder.fp32.onnx", out, {"frame": frames},
+                            tmp_path / "q", reduce_range=True)
+    q8 = [numpy_helper.to_array(t) for t in onnx.load(str(out)).graph.initializer
+          if t.data_type == onnx.TensorProto.INT8 and t.dims]
+    assert q8 and max(int(np.abs(a.astype(np.int32)).max()) for a in q8) <= 64
+    full = [numpy_helper.to_array(t) for t in
+            onnx.load(str(exported_dir / "encoder.int8.onnx")).graph.initializer
+            if t.data_type == onnx.TensorProto.INT8 and t.dims]
+    assert max(int(np.abs(a.astype(np.int32)).max()) for a in full) == 127
