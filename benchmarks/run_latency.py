@@ -28,6 +28,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import os  # noqa: E402
+
+# Before anything imports torch (training does): libgomp's spinning workers would otherwise
+# slow torch and the runtime timed after it in each interleaved round (see bench.torch_runner).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import _fixtures  # noqa: E402
 
 from edgetraj.atomic import write_json, write_text  # noqa: E402
@@ -171,8 +177,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sim-frames", type=int, default=0, help="time the simulator (0: skip)")
     ap.add_argument("--out", type=Path, default=_fixtures.ROOT / "benchmarks" / "results")
     args = ap.parse_args(argv)
-
-    import os
 
     from edgetraj import __version__
     from edgetraj.bench import format_table, run_bench

@@ -365,7 +365,15 @@ def streaming_runner(encoder, temporal, threads: int, batch: int, pool: InputPoo
 
 
 def torch_runner(run, threads: int, batch: int, pool: InputPool) -> Runner:
-    """The PyTorch eager FP32 model of a run folder (the baseline a user starts from)."""
+    """The PyTorch eager FP32 model of a run folder (the baseline a user starts from).
+
+    libgomp's workers spin after every parallel region by default; interleaved with other
+    runtimes on the same cores that spinning slowed torch itself 5-10x (p50 52 -> 6 ms on
+    a loaded machine) and the next ORT run 2x. OMP_WAIT_POLICY=PASSIVE (unless the user set
+    it) is therefore set before torch is first imported; it cannot change afterwards.
+    """
+    if "torch" not in sys.modules:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import torch
 
     from edgetraj.train import load_run
@@ -389,7 +397,8 @@ def torch_runner(run, threads: int, batch: int, pool: InputPool) -> Runner:
     return Runner(f"torch eager {Path(run).name}", "torch", step, {
         "run": str(run), "input_shape": list(shape), "precision": "fp32",
         "torch_threads": torch.get_num_threads(), "torch_interop_threads":
-            torch.get_num_interop_threads()})
+            torch.get_num_interop_threads(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default (set before torch)")})
 
 
 def openvino_runner(path, threads: int, batch: int, pool: InputPool) -> Runner:
@@ -608,7 +617,8 @@ def environment(cores: list[int], threads: int) -> dict:
         "edgetraj": _version("edgetraj"),
         # other work on the machine shows here: figures under load are noisier and slower
         "load_average_1m": round(os.getloadavg()[0], 2),
-        "thread_env": {k: os.environ[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
+        "thread_env": {k: os.environ[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS",
+                                                  "OMP_WAIT_POLICY")
                        if k in os.environ},
     }
 
