@@ -95,6 +95,14 @@ def to_markdown(rows: list[dict], machine: dict) -> str:
             f"{r['frames_per_s']} | {r['goal_s']:g} | {'yes' if r['meets_goal'] else 'no'} | "
             f"{r['load_average_1min_before']} / {r['load_average_1min_after']} | "
             f"{r['output_mb']} |")
+    cores = machine.get("cores_available", 2)
+    busy = [r for r in rows if r["load_average_1min_before"] > cores]
+    if busy:
+        lines += ["", f"The machine was shared while this ran (load above its {cores} cores), "
+                  "so wall time includes waiting for the CPU. With the cores free, a lower bound "
+                  "is CPU time / cores: " + ", ".join(
+                      f"Level {r['level']} {r['cpu_s'] / cores:.1f} s" for r in busy)
+                  + " (an estimate, not a measurement)."]
     lines += ["", "Stages (seconds): static map drawing; SUMO + rendering + PNG encoding, "
               "overlapped; total.", ""]
     for r in rows:

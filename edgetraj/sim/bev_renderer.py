@@ -138,7 +138,7 @@ class StaticMap:
                     self._poly(lane.getShape(), SIDEWALK)
         for e in normal + internal:
             for lane in e.getLanes():
-                if not _is_sidewalk(lane) and lane.allows("passenger") or lane.allows("bus"):
+                if not _is_sidewalk(lane):  # car, bus, bicycle lanes: all asphalt
                     self._poly(_ribbon(lane.getShape(), lane.getWidth()), ASPHALT)
         # kerbs: the road-side edge of every sidewalk lane
         for e in normal:
