@@ -1,0 +1,104 @@
+"""The main job end to end on the embedded default data, as a user would type it.
+
+    simulate (Level 1) -> inspect -> train -> evaluate -> export --int8 -> budget -> bench
+    -> predict
+
+Each stage is the real `edgetraj` command in a subprocess; the script stops at the first
+failure with that command's exit code, and ends with a summary a person can read.
+Everything goes under demo/ (recreated on every run). Takes about 5 minutes on 2 cores.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = Path(os.environ.get("EDGETRAJ_DEMO_DIR", ROOT / "demo"))
+EDGETRAJ = str(Path(sys.executable).with_name("edgetraj"))
+# Demo-sized training: the paper's ranges allow 10-40 epochs; 12 with early stopping fits
+# the 5-minute budget on 2 cores.
+TRAIN_SETTINGS = ["--set", "train.epochs=12", "--set", "train.patience=4"]
+
+
+def run(stage: str, args: list[str], timings: dict, capture_json: bool = False):
+    cmd = [EDGETRAJ, *args]
+    print(f"\n=== {stage}: edgetraj {' '.join(args)}", flush=True)
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, stdout=subprocess.PIPE if capture_json else None, text=True)
+    timings[stage] = time.perf_counter() - t0
+    if proc.returncode != 0:
+        print(f"\ndemo: stage '{stage}' failed with exit code {proc.returncode}", file=sys.stderr)
+        sys.exit(proc.returncode)
+    if capture_json:
+        return json.loads(proc.stdout)
+    return None
+
+
+def main() -> None:
+    if OUT.exists():
+        shutil.rmtree(OUT)
+    OUT.mkdir(parents=True)
+    rec, run_dir, export, pred_dir = OUT / "level1", OUT / "run", OUT / "export", OUT / "predict"
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+
+    run("simulate", ["simulate", "--level", "1", "--out", str(rec), "--seed", "0"], timings)
+    insp = run("inspect", ["inspect", str(rec), "--json"], timings, capture_json=True)
+    run("train", ["train", "--data", str(rec), "--out", str(run_dir), *TRAIN_SETTINGS], timings)
+    ev = run("evaluate", ["evaluate", "--run", str(run_dir), "--data", str(rec), "--json",
+                          "--plot", str(OUT / "test_paths.png")], timings, capture_json=True)
+
+    exp = run("export", ["export", "--run", str(run_dir), "--out", str(export), "--int8",
+                         "--json"], timings, capture_json=True)
+    budget = run("budget", ["budget", str(export / "model.int8.onnx"), "--fps", "10", "--json",
+                            "--streaming", str(export / "encoder.int8.onnx"),
+                            str(export / "temporal.int8.onnx")], timings, capture_json=True)
+    bench = run("bench", ["bench", str(export / "model.fp32.onnx"), str(export / "model.int8.onnx"),
+                          "--streaming", str(export / "encoder.int8.onnx"),
+                          str(export / "temporal.int8.onnx"), "--runs", "300", "--warmup", "30",
+                          "--json"], timings, capture_json=True)
+    pr = run("predict", ["predict", "--model", str(export / "model.int8.onnx"), "--data", str(rec),
+                         "--out", str(pred_dir), "--video", "--every", "50", "--json"], timings,
+             capture_json=True)
+
+    total = time.perf_counter() - t_start
+    print("\n" + "=" * 72)
+    print("edgetraj demo summary")
+    print("=" * 72)
+    print(f"data      {insp['frames']} frames, {insp['duration_s']:.0f} s, "
+          f"{insp['path_length_m']:.0f} m driven, {insp['stops']} stops  ({rec})")
+    if insp.get("tags"):
+        print("          tags: " + ", ".join(f"{k} {v}" for k, v in insp["tags"].items() if v))
+    print(f"model     {run_dir}  (test windows: {ev['windows']})")
+    print(f"          {'':20s} {'ADE m':>7s} {'FDE m':>7s} {'ARMSE m':>8s} {'AMAPE %':>8s}")
+    rows = [("CNN-LSTM (FP32)", ev)] + list(ev["baselines"].items())
+    for name, m in rows:
+        print(f"          {name:20s} {m['ade_m']:7.3f} {m['fde_m']:7.3f} {m['armse']:8.3f} "
+              f"{m['amape']:8.1f}")
+    acc = exp["accuracy"]
+    print(f"          {'INT8 (ONNX Runtime)':20s} {acc['int8']['ade_m']:7.3f} "
+          f"{acc['int8']['fde_m']:7.3f}   (INT8 ADE {100 * acc['ade_increase_rel']:+.2f} % vs FP32, "
+          f"gate {'passed' if acc['passed'] else 'FAILED'})")
+    print(f"plot      {OUT / 'test_paths.png'}")
+    print(f"export    {export}: INT8 model {exp['size_ratio_int8_fp32']:.2f}x the FP32 bytes")
+    verdict = "WITHIN BUDGET" if budget["within_budget_overall"] else "OVER BUDGET"
+    print(f"budget    {budget['total_macs'] / 1e6:.1f} M MACs per window "
+          f"({100 * budget['int8_coverage']:.1f} % int8), {budget['required_tops']:.4f} TOPS "
+          f"needed at {budget['fps']:g} fps on {budget['device']}: {verdict}")
+    print("latency   2 threads, batch 1, interleaved, p50 (ratio to FP32):")
+    for m in bench["models"]:
+        print(f"          {m['name']:50s} {m['p50_ms']:7.2f} ms  {m['ratio_p50']:.2f}x")
+    print(f"predict   {pr['predicted']} frames, INT8 ADE {pr['metrics']['ade_m']:.3f} m; "
+          f"video {pred_dir / 'predictions.mp4'}")
+    print("time      " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items())
+          + f"; total {total:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
