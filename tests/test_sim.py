@@ -296,6 +296,12 @@ def test_cli_simulate_then_inspect(tmp_path):
     assert "not empty" in r.output and "Traceback" not in r.output
 
 
+def test_frame_interval_sets_the_spacing(tmp_path):
+    simulate(tmp_path / "rec", frames=8, frame_interval=1.0, image_size=SMALL)
+    rec = load_recording(tmp_path / "rec")
+    assert np.allclose(np.diff(rec.t), 1.0) and np.all(np.diff(rec.frame) == 10)
+
+
 TINY_OSM = """<?xml version="1.0" encoding="UTF-8"?>
 <osm version="0.6" generator="hand">
   <node id="1" lat="48.1000" lon="11.5000"/>
