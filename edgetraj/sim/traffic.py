@@ -471,7 +471,7 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
     prev_lane: dict[str, tuple[str, int]] = {}
     lane_changes = bend_lane_changes = removed = departed = 0
     last_change: dict[str, float] = {}
-    bend_change_pos: list[float] = []
+    bend_change_pos: list[tuple] = []
     passes: list[dict] = []
     for k in range(n_steps):
         if k:
