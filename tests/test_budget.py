@@ -184,6 +184,26 @@ def test_fixed_batch_is_not_silently_rescaled(tmp_path):
         count_model(path, batch=2)
 
 
+def test_ceil_mode_pool_counts_what_runs(tmp_path):
+    """7 -> MaxPool(k2, s2, pad 1, ceil): onnx's inference at opset 17 says 5, onnxruntime
+    (and torch) run 4, because the last window would start in the padding. The conv after
+    it is counted on what runs."""
+    import onnxruntime as ort
+
+    x = helper.make_tensor_value_info("x", F, [1, 2, 7, 7])
+    y = helper.make_tensor_value_info("y", F, None)
+    nodes = [helper.make_node("MaxPool", ["x"], ["p"], kernel_shape=[2, 2], strides=[2, 2],
+                              pads=[1] * 4, ceil_mode=1),
+             helper.make_node("Conv", ["p", "w"], ["y"])]
+    path = _save(tmp_path / "m.onnx", nodes, [x], [y], [_w("w", 3, 2, 1, 1)])
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    ran = sess.run(None, {"x": np.zeros((1, 2, 7, 7), np.float32)})[0].shape
+    assert ran == (1, 3, 4, 4)
+    c = count_model(path)
+    assert c.nodes[1].output_shape == list(ran)
+    assert c.total_macs == 3 * 4 * 4 * 2
+
+
 def test_contrib_op_shapes_are_inferred(tmp_path):
     """onnx knows nothing of com.microsoft ops: the counter's own rules give the shapes."""
     x = helper.make_tensor_value_info("x", F, [1, 4, 8, 8])

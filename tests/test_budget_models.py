@@ -478,3 +478,29 @@ def test_exported_artefacts_of_a_run(exported_dir):
         counts["temporal.int8"].total_macs
     assert counts["model.int8"].int8_coverage > 0.9
     assert counts["model.fp32"].int8_coverage == 0.0
+
+
+# --- the counter's own conv/pool output-shape rule (used for contrib ops) vs torch ---------
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=60, deadline=None)
+@given(size=st.integers(5, 40), k=st.integers(1, 5), stride=st.integers(1, 3),
+       pad=st.integers(0, 2), dil=st.integers(1, 2), ceil=st.booleans())
+def test_conv_and_pool_output_shape_rule_matches_torch(size, k, stride, pad, dil, ceil):
+    from edgetraj.budget.shapes import conv_out_spatial
+
+    eff = dil * (k - 1) + 1
+    if size + 2 * pad < eff:
+        return
+    attrs = {"strides": [stride, stride], "pads": [pad] * 4, "dilations": [dil, dil]}
+    x = torch.zeros(1, 1, size, size + 3)
+    conv = torch.nn.functional.conv2d(x, torch.zeros(1, 1, k, k), stride=stride,
+                                      padding=pad, dilation=dil)
+    assert conv_out_spatial([size, size + 3], [k, k], attrs) == list(conv.shape[2:])
+    if 2 * pad <= k:  # torch's pooling limit on padding
+        pool = torch.nn.functional.max_pool2d(x, k, stride, pad, dil, ceil_mode=ceil)
+        want = list(pool.shape[2:])
+        assert conv_out_spatial([size, size + 3], [k, k], attrs, ceil_mode=ceil) == want

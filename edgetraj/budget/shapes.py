@@ -115,6 +115,7 @@ def infer_shapes(path, model: onnx.ModelProto, batch: int = 1,
     if not _fix_inputs(path, light.graph, batch, dims or {}, init_names) and batch != 1:
         raise EdgetrajError(f"--batch {batch}: {path} has no symbolic batch dimension (its "
                             "batch is fixed at export); count it without --batch")
+    forced: dict = {}  # shapes onnx cannot give (contrib ops) or gives wrong (ceil pools)
     for _ in range(20):  # each round resolves at least one com.microsoft op, or stops
         try:
             inferred = onnx.shape_inference.infer_shapes(light, strict_mode=False,
@@ -125,16 +126,39 @@ def infer_shapes(path, model: onnx.ModelProto, batch: int = 1,
             except Exception as e:  # a type or rank error in the model itself
                 first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
                 raise EdgetrajError(f"{path}: onnx shape inference failed: {first}") from None
-        shapes = _read_shapes(inferred)
-        added = _apply_rules(inferred, shapes)
+        shapes = _read_shapes(inferred) | forced
+        added = _apply_rules(inferred, shapes) + _fix_ceil_pools(inferred, shapes, forced)
+        forced.update({name: shapes[name] for name in added})
         folded = _fold_shape_values(light, shapes)
         if not added and not folded:
             return shapes
+        # only the forced shapes go back in: everything downstream is inferred again from them
         light.graph.ClearField("value_info")
         light.graph.value_info.extend(
-            helper.make_tensor_value_info(name, et, d) for name, (et, d) in shapes.items()
-            if d is not None and name not in init_names)
+            helper.make_tensor_value_info(name, et, d) for name, (et, d) in forced.items()
+            if name not in init_names)
     return shapes
+
+
+def _fix_ceil_pools(model: onnx.ModelProto, shapes: dict, forced: dict) -> list[str]:
+    """onnx's inference for opsets before 22 keeps a last ceil_mode window that starts in the
+    end padding; onnxruntime and torch drop it (and later ONNX opsets say so). Count what
+    runs: force the runtime's shape. Returns the outputs whose shape was corrected."""
+    fixed = []
+    for node in model.graph.node:
+        if node.op_type not in ("MaxPool", "AveragePool", "LpPool") or \
+                node.domain not in ("", "ai.onnx") or not _attrs(node).get("ceil_mode", 0):
+            continue
+        x = shapes.get(node.input[0], (0, None))[1]
+        out = node.output[0]
+        et, have = shapes.get(out, (0, None))
+        if x is None or out in forced:
+            continue
+        want = _pool_like(node, lambda n: shapes.get(n, (0, None))[1], channels_last=0)
+        if want is not None and want != have:
+            shapes[out] = (et or TensorProto.FLOAT, want)
+            fixed.append(out)
+    return fixed
 
 
 # --- shape arithmetic onnx's data propagation misses -------------------------------------
@@ -221,7 +245,10 @@ def conv_out_spatial(in_sp, kernel, a: dict, ceil_mode: bool = False) -> list[in
         eff = dil[i] * (kernel[i] - 1) + 1
         p = 0 if auto == "VALID" else pads[i] + pads[i + n]
         num = in_sp[i] + p - eff
-        out.append((-(-num // strides[i]) if ceil_mode else num // strides[i]) + 1)
+        o = (-(-num // strides[i]) if ceil_mode else num // strides[i]) + 1
+        if ceil_mode and (o - 1) * strides[i] >= in_sp[i] + pads[i]:
+            o -= 1  # a last window that would start in the end padding is dropped
+        out.append(o)
     return out
 
 
@@ -392,9 +419,9 @@ def _fused_matmul(node, get):
     return _matmul_shape(a, b)
 
 
-def _apply_rules(model: onnx.ModelProto, shapes: dict) -> bool:
-    """Fill in outputs of known contrib ops that inference left unknown. True if any added."""
-    added = False
+def _apply_rules(model: onnx.ModelProto, shapes: dict) -> list[str]:
+    """Fill in outputs of known contrib ops that inference left unknown; the names added."""
+    added = []
 
     def get(name):
         return shapes.get(name, (0, None))[1] if name else None
@@ -423,7 +450,7 @@ def _apply_rules(model: onnx.ModelProto, shapes: dict) -> bool:
         for o, d in zip(node.output, outs, strict=False):
             if o and shapes.get(o, (0, None))[1] is None:
                 shapes[o] = (int(et), [int(v) for v in d])
-                added = True
+                added.append(o)
     return added
 
 
