@@ -504,3 +504,27 @@ def test_conv_and_pool_output_shape_rule_matches_torch(size, k, stride, pad, dil
         pool = torch.nn.functional.max_pool2d(x, k, stride, pad, dil, ceil_mode=ceil)
         want = list(pool.shape[2:])
         assert conv_out_spatial([size, size + 3], [k, k], attrs, ceil_mode=ceil) == want
+
+
+@settings(max_examples=12, deadline=None)
+@given(layers=st.lists(st.tuples(st.integers(1, 4), st.integers(1, 3), st.integers(0, 2),
+                                 st.integers(1, 2), st.sampled_from([1, 2])),
+                       min_size=1, max_size=3),
+       hw=st.integers(12, 24), fc=st.integers(1, 9))
+def test_random_cnn_exports_count_like_torch(tmp_path_factory, layers, hw, fc):
+    """Random conv stacks (kernel, stride, padding, dilation, groups) + a Linear: the ONNX
+    count equals the torch-side count of the same module, exactly."""
+    mods, c, size = [], 4, hw
+    for k, stride, pad, dil, groups in layers:
+        if size + 2 * pad < dil * (k - 1) + 1:
+            break
+        mods += [nn.Conv2d(c, 4 * groups, k, stride, pad, dil, groups=groups), nn.ReLU()]
+        c = 4 * groups
+        size = (size + 2 * pad - dil * (k - 1) - 1) // stride + 1
+    net = nn.Sequential(*mods, nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(c, fc)).eval()
+    x = torch.randn(2, 4, hw, hw)
+    path = _export(net, (x,), tmp_path_factory.mktemp("rnd") / "m.onnx", ["x", "y"])
+    want = torch_macs(net, x[:1])
+    c = count_model(path)
+    assert c.macs_by_kind == want
+    assert c.params == sum(p.numel() for p in net.parameters())
