@@ -335,3 +335,18 @@ def test_osm_import_drives_on_a_real_extract(tmp_path):
     assert report["path_length_m"] > 50  # the ego drove
     rec = load_recording(out)
     assert np.abs(np.diff(np.unwrap(rec.heading))).sum() > math.pi / 2  # round a corner
+    # every frame shows the road the ego is on (the static map covers the whole network)
+    assert min(_asphalt_share(rec.image_path(i)) for i in range(len(rec))) > 0.1
+
+
+def _asphalt_share(png: Path) -> float:
+    from edgetraj.sim.bev_renderer import ASPHALT
+
+    img = cv2.imread(str(png))
+    return float(np.all(img == ASPHALT, axis=2).mean())
+
+
+def test_every_frame_shows_the_road(busy):
+    out, _ = busy
+    rec = load_recording(out)
+    assert min(_asphalt_share(rec.image_path(i)) for i in range(0, len(rec), 5)) > 0.1

@@ -91,7 +91,12 @@ class StaticMap:
 
         net = sumolib.net.readNet(str(net_file), withInternal=True,
                                   withPedestrianConnections=True)
-        (xmin, ymin), (xmax, ymax) = net.getBBoxXY()
+        # from the lane shapes: sumolib's getBBoxXY spans the nodes only, and an OSM road's
+        # shape can bulge far beyond its end nodes
+        pts = np.array([p for e in net.getEdges(withInternal=False) for ln in e.getLanes()
+                        for p in ln.getShape()] + [p for n in net.getNodes()
+                                                   for p in (n.getShape() or [n.getCoord()])])
+        (xmin, ymin), (xmax, ymax) = pts[:, :2].min(axis=0), pts[:, :2].max(axis=0)
         w_m, h_m = xmax - xmin + 2 * margin_m, ymax - ymin + 2 * margin_m
         self.scale = PX_PER_M
         if w_m * h_m * self.scale ** 2 > MAX_MAP_PIXELS:
