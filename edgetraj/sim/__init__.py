@@ -87,7 +87,9 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
         run = traffic.TrafficRun(cfg)
         # the static map is drawn while the child process starts SUMO
         t0 = time.perf_counter()
-        static = bev_renderer.StaticMap(info.net_file)
+        # at the frames' own scale: a 160x120 test frame needs a map 25x smaller
+        static = bev_renderer.StaticMap(
+            info.net_file, scale=bev_renderer.PX_PER_M * min(1.0, w / bev_renderer.IMAGE_WIDTH))
         renderer = bev_renderer.Renderer(static, (w, h))
         timings["static_map_s"] = time.perf_counter() - t0
 

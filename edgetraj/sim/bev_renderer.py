@@ -86,7 +86,7 @@ def _is_sidewalk(lane) -> bool:
 class StaticMap:
     """The network drawn once, north up, at the camera's ground scale (PX_PER_M)."""
 
-    def __init__(self, net_file, margin_m: float = 25.0):
+    def __init__(self, net_file, margin_m: float = 25.0, scale: float = PX_PER_M):
         import sumolib
 
         net = sumolib.net.readNet(str(net_file), withInternal=True,
@@ -98,7 +98,7 @@ class StaticMap:
                                                    for p in (n.getShape() or [n.getCoord()])])
         (xmin, ymin), (xmax, ymax) = pts[:, :2].min(axis=0), pts[:, :2].max(axis=0)
         w_m, h_m = xmax - xmin + 2 * margin_m, ymax - ymin + 2 * margin_m
-        self.scale = PX_PER_M
+        self.scale = scale  # frames smaller than 800x600 need less (see simulate)
         if w_m * h_m * self.scale ** 2 > MAX_MAP_PIXELS:
             self.scale = math.sqrt(MAX_MAP_PIXELS / (w_m * h_m))
         self.x0, self.y1 = xmin - margin_m, ymax + margin_m
