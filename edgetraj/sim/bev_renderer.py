@@ -197,17 +197,9 @@ class Renderer:
         self.w, self.h = size
         self.k = self.w / IMAGE_WIDTH
 
-    def _to_image(self, pts_world: np.ndarray, ego: np.ndarray, z_m: float) -> np.ndarray:
-        ex, ey, th = ego[0], ego[1], ego[2]
-        c, s = math.cos(th), math.sin(th)
-        dx, dy = pts_world[..., 0] - ex, pts_world[..., 1] - ey
-        xe, ye = c * dx + s * dy, -s * dx + c * dy
-        sc = px_per_m_at_height(z_m) * self.k
-        return np.stack([self.w / 2 + xe * sc, self.h / 2 - ye * sc], axis=-1)
-
     def render(self, frame) -> np.ndarray:
         st = self.static
-        ex, ey, th = frame.ego[0], frame.ego[1], frame.ego[2]
+        ex, ey, th = (float(v) for v in frame.ego[:3])
         c, s = math.cos(th), math.sin(th)
         sc, sm = PX_PER_M * self.k, st.scale
         M = np.array([
@@ -216,12 +208,13 @@ class Renderer:
         ])
         img = cv2.warpAffine(st.image, M, (self.w, self.h), flags=cv2.INTER_LINEAR,
                              borderMode=cv2.BORDER_CONSTANT, borderValue=GRASS)
-        for row, vid in zip(frame.vehicles, frame.vehicle_ids, strict=True):
-            self._vehicle(img, frame.ego, row, self._vehicle_colour(vid, int(row[8])))
-        for row, pid in zip(frame.persons, frame.person_ids, strict=True):
-            self._person(img, frame.ego, row, pid)
-        ego_row = np.array([ex, ey, th, EGO_LENGTH_M, EGO_WIDTH_M, EGO_HEIGHT_M, 0, 0, -1])
-        self._vehicle(img, frame.ego, ego_row, EGO)
+        ego = (ex, ey, th)
+        for row, vid in zip(frame.vehicles.tolist(), frame.vehicle_ids, strict=True):
+            self._vehicle(img, ego, row, self._vehicle_colour(vid, int(row[8])))
+        for row, pid in zip(frame.persons.tolist(), frame.person_ids, strict=True):
+            self._person(img, ego, row, pid)
+        self._vehicle(img, ego, (ex, ey, th, EGO_LENGTH_M, EGO_WIDTH_M, EGO_HEIGHT_M, 0, 0),
+                      EGO)
         return img
 
     @staticmethod
@@ -232,14 +225,22 @@ class Renderer:
         return CAR_COLOURS[zlib.crc32(vid.encode()) % len(CAR_COLOURS)]
 
     def _box(self, ego, cx, cy, h, x0, x1, half_w, z):
-        c, s = math.cos(h), math.sin(h)
-        local = np.array([[x1, half_w], [x1, -half_w], [x0, -half_w], [x0, half_w]])
-        world = np.stack([cx + c * local[:, 0] - s * local[:, 1],
-                          cy + s * local[:, 0] + c * local[:, 1]], axis=1)
-        return np.round(self._to_image(world, ego, z) * _F).astype(np.int32)
+        """Pixel corners (cv2 fixed point) of the rectangle x0..x1 along, +-half_w across a
+        body at (cx, cy) heading h, seen at height z. Plain floats: a few corners per call,
+        where numpy's per-call overhead would dominate."""
+        sc = px_per_m_at_height(z) * self.k
+        ec, es = math.cos(ego[2]), math.sin(ego[2])
+        dx, dy = cx - ego[0], cy - ego[1]
+        u0 = self.w / 2 + (ec * dx + es * dy) * sc
+        v0 = self.h / 2 - (-es * dx + ec * dy) * sc
+        c, s = math.cos(h - ego[2]), math.sin(h - ego[2])
+        return np.array([[round((u0 + (c * lx - s * ly) * sc) * _F),
+                          round((v0 - (s * lx + c * ly) * sc) * _F)]
+                         for lx, ly in ((x1, half_w), (x1, -half_w), (x0, -half_w), (x0, half_w))],
+                        dtype=np.int32)
 
     def _vehicle(self, img, ego, row, colour) -> None:
-        cx, cy, h, length, width, height, _speed, braking = row[:8]
+        cx, cy, h, length, width, height, _speed, braking = (float(v) for v in row[:8])
         L2, W2 = length / 2, width / 2
         body = self._box(ego, cx, cy, h, -L2, L2, W2, height)
         if (body[:, 0].max() < 0 or body[:, 1].max() < 0 or body[:, 0].min() > self.w * _F
@@ -261,8 +262,11 @@ class Renderer:
                 cv2.fillPoly(img, [lamp], (30, 30, 255), cv2.LINE_AA, SHIFT)
 
     def _person(self, img, ego, row, pid: str) -> None:
-        p = self._to_image(np.array(row[:2]), ego, PERSON_HEIGHT_M)
-        r = PERSON_RADIUS_M * px_per_m_at_height(PERSON_HEIGHT_M) * self.k
+        sc = px_per_m_at_height(PERSON_HEIGHT_M) * self.k
+        ec, es = math.cos(ego[2]), math.sin(ego[2])
+        dx, dy = row[0] - ego[0], row[1] - ego[1]
+        p = (self.w / 2 + (ec * dx + es * dy) * sc, self.h / 2 - (-es * dx + ec * dy) * sc)
+        r = PERSON_RADIUS_M * sc
         if not (-r < p[0] < self.w + r and -r < p[1] < self.h + r):
             return
         colour = PERSON_COLOURS[zlib.crc32(pid.encode()) % len(PERSON_COLOURS)]
