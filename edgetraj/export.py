@@ -90,13 +90,20 @@ def _wrappers(net, cfg):
 
     encoder = Encoder().eval()
 
+    # Fold the de-normalisation (x * target_std + target_mean) into the trajectory layer:
+    # two float ops fewer in every model, which counts in the streaming head.
+    last = net.temporal.head[-1]
+    with torch.no_grad():
+        last.weight.mul_(net.target_std[:, None])
+        last.bias.mul_(net.target_std).add_(net.target_mean)
+
     class Temporal(nn.Module):
         def __init__(self):
             super().__init__()
-            self.temporal, self.mean, self.std = net.temporal, net.target_mean, net.target_std
+            self.temporal = net.temporal
 
         def forward(self, features: torch.Tensor, odometry: torch.Tensor | None = None):
-            return self.temporal(features, odometry) * self.std + self.mean
+            return self.temporal(features, odometry)  # metres (de-normalisation folded)
 
     class Window(nn.Module):
         def __init__(self, temporal: Temporal):
