@@ -48,13 +48,17 @@ GOALS = [
 
 
 def training_figures(run: Path, seconds: float, summary: dict) -> dict:
+    import json
+
     rows = list(csv.DictReader(io.StringIO((run / "metrics.csv").read_text())))
+    batch = json.loads((run / "config.json").read_text())["train"]["batch_size"]
     n_train = summary["windows"]["train"]
     last = float(rows[-1]["seconds"])
     return {"windows_train": n_train, "epochs": len(rows), "total_s": round(seconds, 2),
             "last_epoch_s": last, "windows_per_s_last_epoch": round(n_train / last, 1),
             "note": "epoch time includes the validation pass; default architecture, batch "
-                    f"{summary.get('batch_size', 16)}, torch threads 2"}
+                    f"{batch}, torch threads 2, OMP_WAIT_POLICY "
+                    f"{os.environ.get('OMP_WAIT_POLICY', 'default')}"}
 
 
 def simulator_figures(work: Path, frames: int) -> dict:
@@ -72,6 +76,23 @@ def simulator_figures(work: Path, frames: int) -> dict:
             "frames_per_s": round(frames / total, 2),
             "simulate_and_render_s": round(timings.get("simulate_and_render_s", float("nan")), 2),
             "note": "Level 1, 800x600 frames, includes SUMO start-up and the static map"}
+
+
+def soak_figures(model: Path, runs: int, threads: int) -> dict:
+    """`edgetraj bench MODEL --runs N --json` in its own, torch-free process (as a user
+    runs it), for the RSS after warm-up vs at the end."""
+    import json
+    import subprocess
+
+    print(f"run_latency: soak, edgetraj bench {model.name} --runs {runs} ...", file=sys.stderr,
+          flush=True)
+    cmd = [sys.executable, "-c", "from edgetraj.cli import main; main()", "bench", str(model),
+           "--runs", str(runs), "--threads", str(threads), "--json"]
+    res = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    s = json.loads(res.stdout)
+    return {"command": f"edgetraj bench {model.name} --runs {runs} --threads {threads}",
+            "runs": runs, "memory": s["memory"], "spinning": s["settings"]["ort_spinning"],
+            **{k: s["models"][0][k] for k in ("p50_ms", "p90_ms", "p99_ms")}}
 
 
 def _by_role(result: dict) -> dict:
@@ -129,8 +150,8 @@ def markdown(report: dict) -> str:
     lines += ["", "## Soak (INT8 window model)", ""]
     if soak:
         m = soak["memory"]
-        lines.append(f"`edgetraj bench model.int8.onnx --runs {soak['runs']}`-equivalent: "
-                     f"RSS after warm-up {m['rss_after_warmup_mb']} MB, at the end "
+        lines.append(f"`{soak['command']}` (own process, no torch; ORT spinning "
+                     f"{'on' if soak['spinning'] else 'off'}): RSS after warm-up {m['rss_after_warmup_mb']} MB, at the end "
                      f"{m['rss_end_mb']} MB (growth {m['rss_growth_after_warmup_mb']:+.1f} MB, "
                      f"max after warm-up {m['rss_max_after_warmup_mb']} MB over "
                      f"{m['rss_samples']} samples); p50 {soak['p50_ms']:.3f} ms, p99 "
@@ -204,18 +225,13 @@ def main(argv: list[str] | None = None) -> int:
                                  (e / "encoder.int8.onnx", e / "temporal.int8.onnx")],
                       torch_run=run, progress=True)
         print(format_table(r), flush=True)
-        soak = None
-        if args.soak:
-            print(f"run_latency: soak, {args.soak} runs ...", file=sys.stderr, flush=True)
-            s = run_bench([e / "model.int8.onnx"], threads=args.threads, warmup=args.warmup,
-                          runs=args.soak, progress=True)
-            soak = {"runs": args.soak, "memory": s["memory"],
-                    **{k: s["models"][0][k] for k in ("p50_ms", "p90_ms", "p99_ms")}}
+        soak = soak_figures(e / "model.int8.onnx", args.soak, args.threads) if args.soak \
+            else None
         sim = simulator_figures(work, args.sim_frames) if args.sim_frames else \
             {"skipped": "not run (pass --sim-frames N)"}
         cfg = exp["config"]["model"]
         report = {
-            "command": command, "date": dt.datetime.now(dt.timezone.utc).strftime(
+            "command": command, "date": dt.datetime.now(dt.UTC).strftime(
                 "%Y-%m-%d %H:%M UTC"), "edgetraj": __version__, "commit": _commit(),
             "machine": f"{platform.system()} {platform.machine()}, python "
                        f"{platform.python_version()}",

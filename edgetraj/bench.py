@@ -179,9 +179,10 @@ def _resolve(path, inp, want: list, meta_keys: list) -> tuple[int, ...]:
         w = want[k] if k < len(want) else None
         if isinstance(d, int) and d > 0:
             if w is not None and d != w:
-                raise EdgetrajError(f"{path}: input '{inp.name}' dim {k} is fixed at {d}, "
-                                    f"but {w} is needed (e.g. --batch {w})" if k == 0 else
-                                    f"{path}: input '{inp.name}' dim {k} is {d}, expected {w}")
+                raise EdgetrajError(f"{path}: input '{inp.name}' has its batch fixed at {d}; "
+                                    f"use --batch {d}" if k == 0 else
+                                    f"{path}: input '{inp.name}' dim {k} is {d}, expected {w} "
+                                    f"(channels-last {list(inp.shape)} vs metadata/--batch)")
             dims.append(d)
         elif w is not None:
             dims.append(w)

@@ -243,7 +243,7 @@ def test_bad_models(models, odd_models, tmp_path):
     cases = [
         ([odd_models["float_input"]], {}, "not a window model"),
         ([models["encoder.fp32"]], {}, "not a window model"),  # rank-4 frame model
-        ([odd_models["fixed_batch"]], {"batch": 2}, "fixed at 1"),
+        ([odd_models["fixed_batch"]], {"batch": 2}, "fixed at 1; use --batch 1"),
         ([odd_models["symbolic_hw"]], {}, "symbolic"),
         ([tmp_path / "missing.onnx"], {}, "not found"),
         ([], {}, "nothing to benchmark"),
