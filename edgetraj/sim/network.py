@@ -79,8 +79,10 @@ def _run_netconvert(args: list[str], what: str) -> None:
     proc = subprocess.run([netconvert_binary(), *args, *_NETCONVERT_COMMON],
                           capture_output=True, text=True)
     if proc.returncode != 0:
-        msg = (proc.stderr or proc.stdout).strip().splitlines()
-        raise EdgetrajError(f"{what}: netconvert failed: {msg[-1] if msg else proc.returncode}")
+        lines = (proc.stderr or proc.stdout).strip().splitlines()
+        errors = [ln for ln in lines if ln.startswith("Error:")] or lines[-1:]
+        raise EdgetrajError(f"{what}: netconvert failed: "
+                            f"{errors[0] if errors else f'exit code {proc.returncode}'}")
 
 
 def build_network(workdir: Path, name: str = "ring", osm: str | Path | None = None) -> NetworkInfo:
