@@ -74,9 +74,12 @@ class TrainConfig:
     # Small random shifts of the whole window's frames (pixels at model resolution); helps
     # a model trained on a few hundred windows. 0 disables.
     augment_shift_px: int = 0
-    # Batches are made of groups of this many consecutive windows, which share frames: the
-    # encoder then runs ~group-fold fewer times per batch. 1 = a plain shuffle of windows.
-    window_group: int = 5
+    # Batches made of groups of this many consecutive windows share frames, so the encoder
+    # runs ~group-fold fewer times per batch. Measured on a Level 1 run (8 epochs): group 5
+    # made epochs ~2.5x cheaper but learned so much less per epoch (test ADE 1.90 m vs
+    # 1.10 m) that it lost overall; 1 = a plain shuffle of windows (shared frames within a
+    # batch are still encoded once).
+    window_group: int = 1
 
 
 @dataclass
