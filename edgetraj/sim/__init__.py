@@ -24,8 +24,9 @@ from edgetraj.errors import EdgetrajError
 from edgetraj.sim.levels import Level
 
 EPOCH = 1_700_000_000.0  # Timestamp of simulation time 0: fixed, so the seed alone decides
-# PNG: zlib level 1 with the "up" filter encodes our flat-coloured frames about 3x faster than
-# OpenCV's default (adaptive filters) at the same size (about 11 kB a frame).
+# PNG: zlib level 1 without PNG row filters encodes our flat-coloured frames several times
+# faster than OpenCV's default (adaptive filters) at about the same size (~27 kB a frame);
+# measured against the "sub"/"up" filters too, which cost 15-20 % more time here.
 
 
 def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int | None = None,
@@ -94,7 +95,7 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
         timings["static_map_s"] = time.perf_counter() - t0
 
         png_params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER,
-                      cv2.IMWRITE_PNG_FILTER_UP]
+                      cv2.IMWRITE_PNG_FILTER_NONE]
 
         def draw(i: int, frame) -> None:
             img = renderer.render(frame)
