@@ -86,11 +86,16 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
 
             cfg.ego_targets = traffic.ego_targets(sumolib.net.readNet(str(info.net_file)))
         run = traffic.TrafficRun(cfg)
-        # the static map is drawn while the child process starts SUMO
+        run.start()  # SUMO loads and warms up in its process while we draw the static map
         t0 = time.perf_counter()
-        # at the frames' own scale: a 160x120 test frame needs a map 25x smaller
-        static = bev_renderer.StaticMap(
-            info.net_file, scale=bev_renderer.PX_PER_M * min(1.0, w / bev_renderer.IMAGE_WIDTH))
+        try:
+            # at the frames' own scale: a 160x120 test frame needs a map 25x smaller
+            static = bev_renderer.StaticMap(
+                info.net_file,
+                scale=bev_renderer.PX_PER_M * min(1.0, w / bev_renderer.IMAGE_WIDTH))
+        except BaseException:
+            run.close()
+            raise
         renderer = bev_renderer.Renderer(static, (w, h))
         timings["static_map_s"] = time.perf_counter() - t0
 

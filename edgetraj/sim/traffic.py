@@ -259,13 +259,31 @@ class TrafficRun:
         self.cfg = cfg
         self.trace: dict[str, np.ndarray] | None = None
         self.summary: dict | None = None
+        self._started = None
+
+    def start(self) -> None:
+        """Start SUMO now (it loads and warms up while the caller does other work)."""
+        if self._started is None:
+            ctx = mp.get_context("spawn")
+            parent, child = ctx.Pipe(duplex=False)
+            proc = ctx.Process(target=_child_main, args=(child, self.cfg), daemon=True)
+            proc.start()
+            child.close()
+            self._started = (parent, proc)
+
+    def close(self) -> None:
+        """Stop a started run that will not be iterated (the caller failed before)."""
+        if self._started is not None:
+            parent, proc = self._started
+            self._started = None
+            parent.close()
+            proc.terminate()
+            proc.join()
 
     def __iter__(self):
-        ctx = mp.get_context("spawn")
-        parent, child = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=_child_main, args=(child, self.cfg), daemon=True)
-        proc.start()
-        child.close()
+        self.start()
+        parent, proc = self._started
+        self._started = None
         done = False
         try:
             while True:
