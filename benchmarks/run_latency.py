@@ -153,9 +153,13 @@ def markdown(report: dict) -> str:
         lines.append(f"`{soak['command']}` (own process, no torch; ORT spinning "
                      f"{'on' if soak['spinning'] else 'off'}): RSS after warm-up {m['rss_after_warmup_mb']} MB, at the end "
                      f"{m['rss_end_mb']} MB (growth {m['rss_growth_after_warmup_mb']:+.1f} MB, "
-                     f"max after warm-up {m['rss_max_after_warmup_mb']} MB over "
+                     f"of it in the second half {m['rss_growth_second_half_mb']:+.2f} MB; max "
+                     f"after warm-up {m['rss_max_after_warmup_mb']} MB over "
                      f"{m['rss_samples']} samples); p50 {soak['p50_ms']:.3f} ms, p99 "
                      f"{soak['p99_ms']:.3f} ms.")
+        lines.append("")
+        lines.append(f"RSS trace (MB, evenly spaced after warm-up): "
+                     f"{' '.join(f'{x:.1f}' for x in m['rss_trace_mb'])}")
     else:
         lines.append("not run (pass --soak N)")
     t, s = report["training"], report["simulator"]

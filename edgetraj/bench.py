@@ -90,7 +90,9 @@ def interleave(runners: Sequence[Runner], warmup: int, runs: int, pool_size: int
     """Run every runner once per round, in order, for `warmup` untimed then `runs` timed
     rounds. Returns (times_ns of shape (runs, len(runners)), memory figures)."""
     total = warmup + runs
-    times = np.zeros((runs, len(runners)), dtype=np.float64)
+    # np.full writes every page now: a lazily mapped np.zeros would grow RSS as it fills
+    # (0.8 MB per 100k runs) and look like a leak in the soak figures.
+    times = np.full((runs, len(runners)), np.nan, dtype=np.float64)
     chunk = max(1, min(1000, total // 25))  # ~25 progress updates, GC passes, RSS samples
     bar = _progress_bar(total, progress)
     samples: list[float] = []
@@ -135,6 +137,13 @@ def interleave(runners: Sequence[Runner], warmup: int, runs: int, pool_size: int
         "rss_max_after_warmup_mb": round(max(samples + [rss_after_warmup]), 1),
         "rss_growth_after_warmup_mb": round(end_rss - rss_after_warmup, 1),
         "rss_samples": len(samples),
+        # a one-off step early on (an allocator arena) is not a leak; growth in the second half is
+        "rss_growth_second_half_mb": round(end_rss - samples[len(samples) // 2], 2) if samples
+        else 0.0,
+        # up to 20 evenly spaced samples: growth that keeps climbing is a leak, a step is not
+        "rss_trace_mb": [round(samples[int(k)], 2) for k in
+                         np.linspace(0, len(samples) - 1, min(20, len(samples)))] if samples
+        else [],
     }
     return times, memory
 
@@ -653,7 +662,8 @@ def _summary_lines(result: dict) -> list[str]:
         f"batch {s['batch']}, warm-up {s['warmup']}, runs {s['runs']}; inputs: {s['inputs']}; "
         f"load average at the end {env.get('load_average_1m', '-')}",
         f"peak RSS {mem['peak_rss_mb']} MB; RSS after warm-up {mem['rss_after_warmup_mb']} MB, "
-        f"at end {mem['rss_end_mb']} MB (growth {mem['rss_growth_after_warmup_mb']:+.1f} MB)",
+        f"at end {mem['rss_end_mb']} MB (growth {mem['rss_growth_after_warmup_mb']:+.1f} MB, "
+        f"in the second half {mem['rss_growth_second_half_mb']:+.2f} MB)",
         f"ratios are to {result['reference']}: 'p50 ratio' = p50 / its p50, 'round ratio' = "
         f"median over rounds of this run's time / its time in the same round",
     ]

@@ -335,5 +335,8 @@ def test_short_soak_shows_no_rss_growth_after_warmup(models):
     r = run_bench([models["model.int8"]], warmup=300, runs=3000)
     mem = r["memory"]
     assert mem["rss_samples"] >= 10
-    # a leak of 350 bytes per run would show as 1 MB here
-    assert mem["rss_max_after_warmup_mb"] - mem["rss_after_warmup_mb"] < 1.0, mem
+    # a leak of 350 bytes per run would show as 0.5 MB over the second half's 1500 runs; a
+    # one-off allocator step after warm-up (seen: 0.6 MB) is allowed but not a steady climb
+    assert mem["rss_growth_second_half_mb"] < 0.5, mem
+    assert mem["rss_max_after_warmup_mb"] - mem["rss_after_warmup_mb"] < 2.0, mem
+    assert len(mem["rss_trace_mb"]) == min(20, mem["rss_samples"])
