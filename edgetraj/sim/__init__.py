@@ -139,11 +139,12 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
             "Timestamp": np.round(EPOCH + sim_t, 3),
             # CARLA is left-handed: y to the right. SUMO is right-handed (y north).
             "x_vehicle_coordinates": ego[:, 0],
-            "y_vehicle_coordinates": -ego[:, 1],
+            "y_vehicle_coordinates": -ego[:, 1] + 0.0,
             "z_vehicle_coordinates": np.zeros(n_frames),
-            **{k: v for k, v in cols.items() if not k.startswith("_")},
+            # (+ 0.0 turns the -0.0 of negated zeros into 0.0 in the file)
+            **{k: v + 0.0 for k, v in cols.items() if not k.startswith("_")},
             "ImageName": [f"{i}.png" for i in range(n_frames)],
-            "yaw_deg": yaw_deg,
+            "yaw_deg": yaw_deg + 0.0,
             "tags": [sorted(t) for t in frame_tags],
         }
         write_recording(tmp, columns)
