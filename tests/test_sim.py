@@ -196,9 +196,10 @@ def test_no_teleports_and_no_jumps(busy):
 
 def test_every_other_vehicle_moves_physically(tmp_path):
     # the state the renderer draws: no actor jumps between frames either
+    from edgetraj.sim.demand import write_demand
     from edgetraj.sim.levels import get_level
     from edgetraj.sim.network import build_network
-    from edgetraj.sim.traffic import TrafficConfig, TrafficRun, write_demand
+    from edgetraj.sim.traffic import TrafficConfig, TrafficRun
 
     lvl = get_level(2)
     info = build_network(tmp_path)

@@ -3,7 +3,7 @@
 `simulate(out, level=1, seed=0)` writes a folder in the paper's format (annotations.tsv and
 0.png, 1.png, ...) that every later step reads like the published data. See docs/simulator.md.
 
-Data flow: network.build_network (netconvert) -> traffic.write_demand -> traffic.TrafficRun
+Data flow: network.build_network (netconvert) -> demand.write_demand -> traffic.TrafficRun
 (libsumo in a child process, streams frames) -> bev_renderer (in threads, PNG encoded there)
 -> sensors + tags -> recording.write_recording, all inside atomic_directory.
 """
@@ -52,7 +52,7 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
 
     from edgetraj.atomic import atomic_directory
     from edgetraj.recording import write_recording
-    from edgetraj.sim import bev_renderer, levels, sensors, tags, traffic
+    from edgetraj.sim import bev_renderer, demand, levels, sensors, tags, traffic
     from edgetraj.sim import network as netmod
 
     lvl = level if isinstance(level, Level) else levels.get_level(level)
@@ -76,7 +76,7 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
         work = Path(work)
         info = netmod.build_network(work, name=network, osm=osm)
         duration = (n_frames - 1) * frame_interval
-        routes = traffic.write_demand(info, lvl, seed, duration, work)
+        routes = demand.write_demand(info, lvl, seed, duration, work)
         cfg = traffic.TrafficConfig(
             net_file=str(info.net_file), routes_file=str(routes), seed=seed, frames=n_frames,
             steps_per_frame=steps_per_frame, warmup_s=lvl.warmup_s, osm=osm is not None,
@@ -84,7 +84,7 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
         if cfg.osm:
             import sumolib
 
-            cfg.ego_targets = traffic.ego_targets(sumolib.net.readNet(str(info.net_file)))
+            cfg.ego_targets = demand.ego_targets(sumolib.net.readNet(str(info.net_file)))
         run = traffic.TrafficRun(cfg)
         run.start()  # SUMO loads and warms up in its process while we draw the static map
         t0 = time.perf_counter()

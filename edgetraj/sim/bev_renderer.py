@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from edgetraj.camera import IMAGE_HEIGHT, IMAGE_WIDTH, PX_PER_M, px_per_m_at_height
-from edgetraj.sim.traffic import EGO_HEIGHT_M, EGO_LENGTH_M, EGO_WIDTH_M
+from edgetraj.sim.demand import EGO_HEIGHT_M, EGO_LENGTH_M, EGO_WIDTH_M
 
 # BGR colours
 GRASS = (72, 118, 84)

@@ -1,7 +1,7 @@
 """Level 1 / Level 2 presets: the paper's two recordings (1000 and 5000 frames), ours in SUMO.
 
 Level 1 has few vehicles and pedestrians, Level 2 many more. Rates are totals per hour of
-simulated time; traffic.write_demand spreads them over its flows (routes, zebras, sidewalks).
+simulated time; demand.write_demand spreads them over its flows (routes, zebras, sidewalks).
 """
 
 from __future__ import annotations
