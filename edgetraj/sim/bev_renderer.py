@@ -154,7 +154,10 @@ class StaticMap:
         for e in normal:
             road = [ln for ln in e.getLanes() if not _is_sidewalk(ln) and ln.allows("passenger")]
             for a in road[:-1]:
-                for piece in _dashes(_offset(a.getShape(), a.getWidth() / 2), 3.0, 3.0):
+                # 3 m dashes, 9 m gaps (the US 10 ft / 30 ft pattern): a 12 m period is longer
+                # than twice the 4.2 m the ego covers per 0.5 s frame at 30 km/h, so the dashes
+                # do not alias (a 6 m period looks like the road sliding backwards)
+                for piece in _dashes(_offset(a.getShape(), a.getWidth() / 2), 3.0, 9.0):
                     self._line(piece, MARKING, 0.15)
             if road and self._has_opposite(e):
                 last = road[-1]
