@@ -163,15 +163,17 @@ def budget_cmd(model, device, fps, batch, dims, as_json, per_layer, streaming, a
               help="Also write encoder.* and temporal.* for frame-by-frame inference.")
 @click.option("--lstm", type=click.Choice(["dynamic", "fp32"]), default="dynamic",
               show_default=True, help="INT8 models: DynamicQuantizeLSTM or keep the LSTM FP32.")
+@click.option("--fc", type=click.Choice(["dynamic", "static"]), default="dynamic",
+              show_default=True, help="INT8 models: fully connected layers dynamic or static.")
 @click.option("--json", "as_json", is_flag=True)
 def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
-           max_ade_increase, streaming, lstm, as_json):
+           max_ade_increase, streaming, lstm, fc, as_json):
     """ONNX export (FP32, optional INT8) with parity checks and the INT8 accuracy gate."""
     from edgetraj.export import export_run, format_report
 
     r = export_run(run, out, int8=int8, calib_data=calib_data, calib_samples=calib_samples,
                    calibration=calibration, per_channel=per_channel,
-                   max_ade_increase=max_ade_increase, streaming=streaming, lstm=lstm,
+                   max_ade_increase=max_ade_increase, streaming=streaming, lstm=lstm, fc=fc,
                    log=lambda m: click.echo(m, err=True))
     click.echo(json.dumps(r, indent=2) if as_json else format_report(r))
     if r["status"] != "ok":

@@ -254,6 +254,7 @@ def _versions() -> dict:
 def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samples: int = 128,
                calibration: str = "minmax", per_channel: bool = True,
                max_ade_increase: float = 0.02, streaming: bool = True, *, lstm: str = "dynamic",
+               fc: str = "dynamic",
                threads: int = 2, log=None) -> dict:
     """Export a run folder; returns the content of export.json.
 
@@ -279,6 +280,8 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
     if calibration not in quantize.CALIBRATIONS:
         raise EdgetrajError(f"--calibration: unknown method {calibration!r} "
                             f"(one of {', '.join(quantize.CALIBRATIONS)})")
+    if fc not in quantize.FC_CHOICES:
+        raise EdgetrajError(f"fc: unknown choice {fc!r} (one of {', '.join(quantize.FC_CHOICES)})")
     if lstm not in quantize.LSTM_CHOICES:
         raise EdgetrajError(f"lstm: unknown choice {lstm!r} (one of "
                             f"{', '.join(quantize.LSTM_CHOICES)})")
@@ -385,7 +388,9 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
                 h.update(cal["odometry"].tobytes())
             report["cpu"] = cpu
             report["quantization"] = {
-                "format": "QDQ static", "op_types": quantize.OP_TYPES,
+                "format": "QDQ static" + (", fully connected layers dynamic" if fc == "dynamic"
+                                          else "") + (", LSTM dynamic" if lstm == "dynamic" else ""),
+                "op_types_static": quantize.OP_TYPES,
                 "activation_type": types["activation_type"], "weight_type": types["weight_type"],
                 "per_channel": per_channel, "reduce_range": types["reduce_range"],
                 "why": types["why"], "calibration": calibration,
@@ -394,9 +399,11 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
                 "input": "uint8 frame fed to the stem's DequantizeLinear (scale 1, zero point 0)",
                 "lstm": {"precision": "int8-dynamic" if lstm == "dynamic" else "fp32",
                          "why": quantize.LSTM_CHOICES[lstm]},
+                "fc": {"precision": "int8-dynamic" if fc == "dynamic" else "int8-static",
+                       "why": quantize.FC_CHOICES[fc]},
             }
             qargs = dict(calibration=calibration, per_channel=per_channel,
-                         reduce_range=types["reduce_range"], lstm=lstm)
+                         reduce_range=types["reduce_range"], lstm=lstm, fc=fc)
             say(f"quantizing the window model ({len(cidx)} calibration windows, {calibration})")
             m = quantize.quantize_model(work / "model.fp32.onnx", work / "model.int8.onnx", cal,
                                         work / "q", **qargs)

@@ -47,6 +47,12 @@ LSTM_CHOICES = {
     "fp32": "kept FP32 (standard ONNX LSTM, no contrib op): ~1-2 % of the window's MACs, the "
             "recurrent state stays exact; costs file size (window ~0.40x of FP32)",
 }
+FC_CHOICES = {
+    "dynamic": "fully connected layers as DynamicQuantizeMatMul (int8 weights, input range "
+               "measured per call): with static 8-bit activations the encoder's two FC layers "
+               "cost +1.7 % test ADE on Level 2, dynamically quantized +0.2-0.3 %",
+    "static": "fully connected layers static QDQ (QGemm, calibrated ranges)",
+}
 # CPU flags that decide the int8 recipe (recorded in export.json).
 RELEVANT_FLAGS = ("sse4_1", "avx2", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni",
                   "amx_tile", "amx_int8", "amx_bf16", "avx512_bf16", "asimddp", "i8mm")
@@ -121,7 +127,7 @@ def _method(calibration: str):
 
 def quantize_model(fp32_path: Path, out_path: Path, inputs: dict[str, np.ndarray],
                    work: Path, calibration: str = "minmax", per_channel: bool = True,
-                   reduce_range: bool = False, lstm: str = "dynamic"):
+                   reduce_range: bool = False, lstm: str = "dynamic", fc: str = "dynamic"):
     """FP32 ONNX file -> INT8 QDQ ONNX ModelProto (also written to `out_path`)."""
     import onnx
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_dynamic, quantize_static
@@ -129,9 +135,18 @@ def quantize_model(fp32_path: Path, out_path: Path, inputs: dict[str, np.ndarray
 
     if lstm not in LSTM_CHOICES:
         raise EdgetrajError(f"lstm: unknown choice {lstm!r} (one of {', '.join(LSTM_CHOICES)})")
+    if fc not in FC_CHOICES:
+        raise EdgetrajError(f"fc: unknown choice {fc!r} (one of {', '.join(FC_CHOICES)})")
     work.mkdir(parents=True, exist_ok=True)
     pre = work / f"{fp32_path.stem}.pre.onnx"
     quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=False)
+    exclude = output_layers(onnx.load(str(pre)))
+    dynamic_nodes: list[str] = []
+    if fc == "dynamic":
+        m = onnx.load(str(pre))
+        dynamic_nodes = gemm_to_matmul(m, exclude)
+        onnx.save(m, str(pre))
+        exclude += dynamic_nodes
     qdq = work / f"{fp32_path.stem}.qdq.onnx"
     cache = None
     with contextlib.redirect_stdout(io.StringIO()):  # ORT's calibrators print progress
@@ -139,20 +154,22 @@ def quantize_model(fp32_path: Path, out_path: Path, inputs: dict[str, np.ndarray
             cache = _entropy_ranges(pre, inputs, work / f"{fp32_path.stem}.entropy.json")
         quantize_static(
             str(pre), str(qdq), ArrayReader(inputs), quant_format=QuantFormat.QDQ,
-            nodes_to_exclude=output_layers(onnx.load(str(pre))),
+            nodes_to_exclude=exclude,
             op_types_to_quantize=OP_TYPES, per_channel=per_channel, reduce_range=reduce_range,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
             calibrate_method=_method(calibration), calibration_cache_path=cache,
             extra_options={"ActivationSymmetric": False, "WeightSymmetric": True,
                            "CalibMovingAverage": False})
     model = onnx.load(str(qdq))
-    if lstm == "dynamic" and any(n.op_type == "LSTM" for n in model.graph.node):
+    if lstm == "dynamic":
+        dynamic_nodes += [n.name for n in model.graph.node if n.op_type == "LSTM"]
+    if dynamic_nodes:
         dyn = work / f"{fp32_path.stem}.dyn.onnx"
         logging.disable(logging.WARNING)  # "check if the model is already quantized": it is,
-        try:                              # on purpose (QDQ convs, now the LSTM on top)
-            quantize_dynamic(str(qdq), str(dyn), op_types_to_quantize=["LSTM"],
-                             weight_type=QuantType.QInt8, per_channel=False,
-                             reduce_range=reduce_range)
+        try:                              # on purpose (QDQ convs, now LSTM/FC on top)
+            quantize_dynamic(str(qdq), str(dyn), op_types_to_quantize=["LSTM", "MatMul"],
+                             nodes_to_quantize=dynamic_nodes, weight_type=QuantType.QInt8,
+                             per_channel=False, reduce_range=reduce_range)
         finally:
             logging.disable(logging.NOTSET)
         model = onnx.load(str(dyn))
@@ -160,6 +177,40 @@ def quantize_model(fp32_path: Path, out_path: Path, inputs: dict[str, np.ndarray
     onnx.checker.check_model(model)
     onnx.save(model, str(out_path))
     return model
+
+
+def gemm_to_matmul(model, skip: list[str]) -> list[str]:
+    """Rewrite each Gemm (a torch Linear: transB=1, alpha=beta=1) not in `skip` as
+    MatMul(x, W^T) + Add(b), the form ORT's dynamic quantizer understands (it has no Gemm
+    handler). Returns the new MatMul node names."""
+    from onnx import helper, numpy_helper
+
+    g = model.graph
+    inits = {t.name: t for t in g.initializer}
+    names = []
+    for n in list(g.node):
+        if n.op_type != "Gemm" or n.name in skip or n.input[1] not in inits:
+            continue
+        attrs = {a.name: helper.get_attribute_value(a) for a in n.attribute}
+        if (attrs.get("transA", 0), attrs.get("transB", 0), attrs.get("alpha", 1.0),
+                attrs.get("beta", 1.0)) != (0, 1, 1.0, 1.0) or len(n.input) < 3:
+            continue
+        w = numpy_helper.to_array(inits[n.input[1]])
+        wt = numpy_helper.from_array(np.ascontiguousarray(w.T), f"{n.input[1]}_T")
+        g.initializer.append(wt)
+        mm = helper.make_node("MatMul", [n.input[0], wt.name], [f"{n.output[0]}_mm"],
+                              name=f"{n.name}_MatMul")
+        add = helper.make_node("Add", [mm.output[0], n.input[2]], [n.output[0]],
+                               name=f"{n.name}_Add")
+        i = list(g.node).index(n)
+        g.node.remove(n)
+        g.node.insert(i, add)
+        g.node.insert(i, mm)
+        names.append(mm.name)
+    used = {i for n in g.node for i in n.input}
+    for t in [t for t in g.initializer if t.name not in used]:
+        g.initializer.remove(t)
+    return names
 
 
 def output_layers(model) -> list[str]:

@@ -42,6 +42,9 @@ def test_all_files_and_report(exported_dir):
     assert r["quantization"]["weight_type"] == "int8"
     assert set(r["cpu"]["flags"]) <= set(open("/proc/cpuinfo").read().split())
     assert r["quantization"]["lstm"]["precision"] == "int8-dynamic"  # the default
+    assert r["quantization"]["fc"]["precision"] == "int8-dynamic"  # the default
+    opt = r["optimized_graph"]["encoder.int8.onnx"]["nodes"]
+    assert opt["com.microsoft.DynamicQuantizeMatMul"] == 2 and "Gemm" not in opt
     for m in ("model", "temporal"):
         assert r["files"][f"{m}.int8.onnx"]["nodes"]["com.microsoft.DynamicQuantizeLSTM"] == 2
         assert "LSTM" not in r["files"][f"{m}.int8.onnx"]["nodes"]
@@ -55,7 +58,8 @@ def test_all_files_and_report(exported_dir):
     assert r["files"]["model.int8.onnx"]["nodes"].get("QuantizeLinear", 0) > 0
     assert "QuantizeLinear" not in r["files"]["model.fp32.onnx"]["nodes"]
     # no float cast or quantize of the input pixels: the stem reads the uint8 frame
-    assert "Cast" not in r["files"]["encoder.int8.onnx"]["nodes"]
+    assert "Cast" not in r["optimized_graph"]["encoder.int8.onnx"]["nodes"]
+    assert "Cast" in r["optimized_graph"]["encoder.fp32.onnx"]["nodes"]
     # parity on real frames
     p = r["parity"]
     assert p["torch_vs_fp32_batch1_max_abs_m"] < 1e-4
@@ -236,12 +240,14 @@ def test_odometry_models_take_a_second_input(synthetic_recording, tmp_path):
     train([synthetic_recording], run, tiny_config("model.odometry=true", "train.epochs=1"),
           progress=False, log=lambda m: None)
     out = tmp_path / "exp"
-    r = export_run(run, out, int8=True, streaming=True, calib_samples=4, lstm="fp32")
+    r = export_run(run, out, int8=True, streaming=True, calib_samples=4, lstm="fp32",
+                   fc="static")
     assert r["status"] == "ok", r["failure"]
     assert r["parity"]["torch_vs_fp32_batch3_max_abs_m"] < 1e-4
     assert r["parity"]["streaming_vs_window_fp32_max_abs_m"] < 1e-5
     assert r["quantization"]["lstm"]["precision"] == "fp32"
     assert r["files"]["temporal.int8.onnx"]["nodes"]["LSTM"] == 2
+    assert r["optimized_graph"]["encoder.int8.onnx"]["nodes"]["com.microsoft.QGemm"] == 2
     for name in ("model.int8.onnx", "temporal.fp32.onnx"):
         s = _session(out / name)
         assert [i.name for i in s.get_inputs()][1] == "odometry"
