@@ -103,18 +103,25 @@ def test_renderer_maps_the_world_exactly_as_the_camera_model(ring_map, heading_d
     vx, vy = ego[0] + 8 * c - 3.2 * s, ego[1] + 8 * s + 3.2 * c
     frame = _frame(vehicles=[(vx, vy, ego[2], 4.5, 1.8, 1.5, 0, 0, 3)], ego=ego)
     img = Renderer(st).render(frame)
-    # the static ground: world points land where camera.ego_to_pixel says
-    pts = rng.uniform([-14, -10], [14, 10], (400, 2))
+    # the static ground: the image pixel at (u, v) shows the map where the inverse of
+    # camera.ego_to_pixel puts it (bilinear between the 4 map pixels around that point)
+    u = rng.integers(0, 800, 2000)
+    v = rng.integers(0, 600, 2000)
+    pts = np.stack([(u - 400) / PX_PER_M, (300 - v) / PX_PER_M], axis=1)  # ego frame, m
+    assert np.allclose(ego_to_pixel(pts), np.stack([u, v], axis=1))
     world = np.stack([ego[0] + c * pts[:, 0] - s * pts[:, 1],
                       ego[1] + s * pts[:, 0] + c * pts[:, 1]], axis=1)
-    uv = np.round(ego_to_pixel(pts)).astype(int)
-    UV = np.round(st.to_px(world)).astype(int)
-    same = np.all(img[uv[:, 1], uv[:, 0]].astype(int) - st.image[UV[:, 1], UV[:, 0]] == 0,
-                  axis=1)
-    far_from_car = np.hypot(pts[:, 0] - 8, pts[:, 1] - 3.2) > 4
-    far_from_ego = np.hypot(*pts.T) > 3.5
-    keep = far_from_car & far_from_ego
-    assert same[keep].mean() > 0.93  # the rest are anti-aliased edges
+    XY = st.to_px(world)
+    x0, y0 = np.floor(XY[:, 0]).astype(int), np.floor(XY[:, 1]).astype(int)
+    around = np.stack([st.image[y0 + dy, x0 + dx] for dy in (0, 1) for dx in (0, 1)]).astype(int)
+    got = img[v, u].astype(int)
+    inside = np.all((got >= around.min(axis=0) - 1) & (got <= around.max(axis=0) + 1), axis=1)
+    keep = (np.hypot(pts[:, 0] - 8, pts[:, 1] - 3.2) > 4) & (np.hypot(*pts.T) > 3.5)
+    assert inside[keep].all()
+    # and a map a few pixels off would not pass (on the edges of markings and kerbs)
+    shifted = np.stack([st.image[y0 + dy, x0 + dx + 2] for dy in (0, 1) for dx in (0, 1)])
+    off = np.all((got >= shifted.min(axis=0) - 1) & (got <= shifted.max(axis=0) + 1), axis=1)
+    assert not off[keep].all()
     # the vehicle (kind 3: a bus colour) spans exactly its box at roof height (pinhole scale)
     mask = np.all(img.astype(int) == (30, 170, 235), axis=2)
     vs, us = np.nonzero(mask)

@@ -12,7 +12,8 @@ import numpy as np
 STOPPED_MS = 0.1
 BRAKING_MS2 = -0.5
 BEND_DEG_S = 3.0
-AHEAD_M = (0.0, 30.0)      # a pedestrian on a crossing this far ahead of the ego centre ...
+# a pedestrian on a crossing of the ego's route (traffic.py flags those) this far ahead ...
+AHEAD_M = (0.0, 30.0)
 AHEAD_LATERAL_M = 12.0     # ... and at most this far to either side counts as "ahead"
 STOP_FOR_PED_M = 25.0      # the ego brakes/stands for a pedestrian this close
 ALONGSIDE_X_M = 8.0        # a vehicle level with the ego (longitudinal offset) ...

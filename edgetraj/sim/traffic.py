@@ -27,7 +27,7 @@ from edgetraj.sim.demand import EGO_ID, EGO_LENGTH_M, KIND, LAT_FACTOR
 
 STEP_S = 0.1
 VIEW_RADIUS_M = 35.0   # actors further than this from the ego are not in the camera's view
-_CROSSING = re.compile(r"^:.*_c\d+$")
+_CROSSING_EDGE = re.compile(r'<edge id="([^"]+)" function="crossing" crossingEdges="([^"]*)"')
 
 
 @dataclass
@@ -41,7 +41,8 @@ class Frame:
     vehicles: np.ndarray           # (N, 9) cx, cy, heading, length, width, height, speed,
     #                                braking (0/1), kind (index into VTYPES; -1 other)
     vehicle_ids: list[str]
-    persons: np.ndarray            # (M, 4) x, y, heading, on_crossing (0/1)
+    persons: np.ndarray            # (M, 4) x, y, heading, on a crossing of the ego's route
+    #                                (1: on a crossing over the ego's current or next edges)
     person_ids: list[str]
 
 
@@ -258,6 +259,13 @@ def _retarget_osm_ego(traci, cfg: TrafficConfig, rng) -> None:
             continue
 
 
+def _crossings(net_file: str) -> dict[str, frozenset[str]]:
+    """Pedestrian crossing edge -> the road edges it crosses (from the .net.xml)."""
+    with open(net_file, encoding="utf-8") as f:
+        text = f.read()
+    return {cid: frozenset(edges.split()) for cid, edges in _CROSSING_EDGE.findall(text)}
+
+
 STUCK_S = 90.0
 
 
@@ -290,6 +298,7 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
         if traci.simulation.getTime() > deadline:
             raise EdgetrajError("the ego could not be inserted (its start is blocked)")
     lanes = _LaneDirections(traci)
+    crossings = _crossings(cfg.net_file)
     ego_path = _EgoPath(traci.vehicle.getPosition(EGO_ID), traci.vehicle.getAngle(EGO_ID))
     n_steps = (cfg.frames - 1) * cfg.steps_per_frame + 1
     tr = {k: np.zeros(n_steps) for k in ("t", "x", "y", "heading", "s", "speed_sumo")}
@@ -366,12 +375,16 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
         prev_order = {road: [v for _, v, _ in sorted(vs)] for road, vs in lanes_now.items()}
         prev_lane = {v: prev_lane[v] for road in lanes_now for _, v, _ in lanes_now[road]}
         persons, pids = [], []
+        route = traci.vehicle.getRoute(EGO_ID)
+        idx = traci.vehicle.getRouteIndex(EGO_ID)
+        ego_next = set(route[max(idx, 0):idx + 3])  # the edge it is on and the next two
         for pid in traci.person.getIDList():
             px, py = traci.person.getPosition(pid)
             if math.hypot(px - cx, py - cy) > VIEW_RADIUS_M:
                 continue
-            on_crossing = 1.0 if _CROSSING.match(traci.person.getRoadID(pid)) else 0.0
-            persons.append((px, py, math.radians(90.0 - traci.person.getAngle(pid)), on_crossing))
+            crossed = crossings.get(traci.person.getRoadID(pid))
+            on_path = 1.0 if crossed and not crossed.isdisjoint(ego_next) else 0.0
+            persons.append((px, py, math.radians(90.0 - traci.person.getAngle(pid)), on_path))
             pids.append(pid)
         leader = traci.vehicle.getLeader(EGO_ID, 60.0)
         gap = leader[1] if leader and leader[0] else math.inf
