@@ -107,17 +107,26 @@ def _by_role(result: dict) -> dict:
     return roles
 
 
-def goals(result: dict, export: dict) -> list[dict]:
-    roles, out = _by_role(result), []
+def goals(result: dict, spin: dict | None, export: dict) -> list[dict]:
+    """Each goal on the main comparison (p50 ratio and median per-round ratio) and, where it
+    has the models, on the spinning-on pass (the Predictor's deployed setting)."""
+    out = []
     for label, num, den, limit in GOALS:
-        if num in roles and den in roles:
-            v = roles[num]["p50_ms"] / roles[den]["p50_ms"]
-            out.append({"goal": label, "value": round(v, 3), "limit": limit, "met": v <= limit})
-        else:
-            out.append({"goal": label, "value": None, "limit": limit, "met": None})
+        g = {"goal": label, "limit": limit}
+        for tag, res in (("", result), ("spinning_on_", spin)):
+            roles = _by_role(res) if res else {}
+            if num in roles and den in roles:
+                v = roles[num]["p50_ms"] / roles[den]["p50_ms"]
+                g[f"{tag}value"], g[f"{tag}met"] = round(v, 3), v <= limit
+            else:
+                g[f"{tag}value"], g[f"{tag}met"] = None, None
+        roles = _by_role(result)
+        if num in roles and den in roles and den == "ort_fp32":
+            g["round_ratio"] = round(roles[num]["ratio_per_round_median"], 3)
+        out.append(g)
     size = export.get("size_ratio_int8_fp32")
-    out.append({"goal": "model.int8.onnx <= 0.3x the bytes of model.fp32.onnx",
-                "value": size, "limit": 0.3, "met": None if size is None else size <= 0.3})
+    out.append({"goal": "model.int8.onnx <= 0.3x the bytes of model.fp32.onnx", "limit": 0.3,
+                "value": size, "met": None if size is None else size <= 0.3})
     return out
 
 
@@ -139,13 +148,28 @@ def markdown(report: dict) -> str:
         f"inputs are real frames of that recording. Exported with "
         f"`export_run(..., int8=True, streaming=True, calib_samples=16)`.", "",
         "## Side by side (interleaved round by round)", "", format_markdown(r), "",
-        "## Goals of the export issue", "", "| goal | value | limit | met |",
-        "|---|---:|---:|---|",
+        "## Same ORT models with thread spinning on (the Predictor's setting)", "",
+        "`make_session(spinning=True)` spins during a run and stops when it returns "
+        "(`session.force_spinning_stop`). Spinning buys a lower p50 and, on a machine shared "
+        "with other work, costs a much longer tail, which is why the comparison above runs with "
+        "it off. OpenVINO and torch are not in this pass.", "",
+        format_markdown(report["bench_spinning_on"]) if report.get("bench_spinning_on")
+        else "not run", "",
+        "## Goals of the export issue", "",
+        "| goal | spinning off: p50 ratio | (median per-round ratio) | spinning on: p50 ratio "
+        "| limit | met (off / on) |", "|---|---:|---:|---:|---:|---|",
     ]
+
+    def fmt(v):
+        return "-" if v is None else f"{v:.3f}"
+
+    def yes(m):
+        return "n/a" if m is None else ("yes" if m else "**no**")
+
     for g in report["goals"]:
-        v = "-" if g["value"] is None else f"{g['value']:.3f}"
-        met = "n/a" if g["met"] is None else ("yes" if g["met"] else "**no**")
-        lines.append(f"| {g['goal']} | {v} | {g['limit']} | {met} |")
+        lines.append(f"| {g['goal']} | {fmt(g['value'])} | {fmt(g.get('round_ratio'))} | "
+                     f"{fmt(g.get('spinning_on_value'))} | {g['limit']} | {yes(g['met'])} / "
+                     f"{yes(g.get('spinning_on_met'))} |")
     soak = report.get("soak")
     lines += ["", "## Soak (INT8 window model)", ""]
     if soak:
@@ -229,6 +253,13 @@ def main(argv: list[str] | None = None) -> int:
                                  (e / "encoder.int8.onnx", e / "temporal.int8.onnx")],
                       torch_run=run, progress=True)
         print(format_table(r), flush=True)
+        print("run_latency: the ORT models again with spinning on ...", file=sys.stderr,
+              flush=True)
+        r_spin = run_bench([e / "model.fp32.onnx", e / "model.int8.onnx"], threads=args.threads,
+                           warmup=args.warmup, runs=args.runs, data=rec, spinning=True,
+                           streaming=[(e / "encoder.int8.onnx", e / "temporal.int8.onnx")],
+                           progress=True)
+        print(format_table(r_spin), flush=True)
         soak = soak_figures(e / "model.int8.onnx", args.soak, args.threads) if args.soak \
             else None
         sim = simulator_figures(work, args.sim_frames) if args.sim_frames else \
@@ -249,7 +280,8 @@ def main(argv: list[str] | None = None) -> int:
                      f"{exp['config']['data']['n_past']}",
             "export": {k: exp.get(k) for k in ("status", "size_ratio_int8_fp32", "quantization",
                                                "optimized_graph", "accuracy", "warnings")},
-            "bench": r, "goals": goals(r, exp), "soak": soak, "training": training,
+            "bench": r, "bench_spinning_on": r_spin, "goals": goals(r, r_spin, exp),
+            "soak": soak, "training": training,
             "simulator": sim,
         }
     args.out.mkdir(parents=True, exist_ok=True)
@@ -257,7 +289,8 @@ def main(argv: list[str] | None = None) -> int:
     write_text(args.out / "latency.md", markdown(report))
     print(f"run_latency: wrote {args.out / 'latency.md'} and latency.json", file=sys.stderr)
     for g in report["goals"]:
-        print(f"goal: {g['goal']}: {g['value']} (limit {g['limit']}, met {g['met']})")
+        print(f"goal: {g['goal']}: {g['value']} (spinning on: {g.get('spinning_on_value')}; "
+              f"limit {g['limit']})")
     return 0
 
 
