@@ -76,7 +76,7 @@ def run_once(level: int, work: Path) -> dict:
     }
 
 
-def to_markdown(rows: list[dict], machine: dict) -> str:
+def to_markdown(rows: list[dict], machine: dict, history: list[dict] | None = None) -> str:
     lines = [
         "# `edgetraj simulate` end to end",
         "",
@@ -108,6 +108,12 @@ def to_markdown(rows: list[dict], machine: dict) -> str:
     for r in rows:
         lines.append(f"- Level {r['level']}: {json.dumps(r['stages_s'])}")
     lines += ["", "Machine: " + ", ".join(f"{k} {v}" for k, v in machine.items()), ""]
+    if history:
+        lines += ["## Earlier runs on this machine (load varies; the code changed a little between them, see git log)", "",
+                  "| date | level | wall s | CPU s | load before |", "| --- | --- | --- | --- | --- |"]
+        lines += [f"| {h['date']} | {h['level']} | {h['wall_s']} | {h['cpu_s']} | "
+                  f"{h['load_average_1min_before']} |" for h in history]
+        lines.append("")
     return "\n".join(lines)
 
 
@@ -128,12 +134,21 @@ def main(argv: list[str] | None = None) -> int:
                 r = run_once(level, Path(work))
                 print(json.dumps(r), flush=True)
                 rows.append(r)
-    md = to_markdown(rows, machine)
+    date = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    # keep earlier runs: on a shared machine one run says little about the code's speed
+    history: list[dict] = []
+    try:
+        old = json.loads((RESULTS / "simulate.json").read_text())
+        history = old.get("history", []) + [dict(r, date=old.get("date", "?"))
+                                            for r in old.get("runs", [])]
+    except (OSError, ValueError):
+        pass
+    history = history[-30:]
+    md = to_markdown(rows, machine, history)
     print(md)
     if not args.no_write:
-        write_json(RESULTS / "simulate.json", {"machine": machine, "runs": rows,
-                                                "date": time.strftime("%Y-%m-%d %H:%M UTC",
-                                                                      time.gmtime())})
+        write_json(RESULTS / "simulate.json", {"machine": machine, "runs": rows, "date": date,
+                                                "history": history})
         write_text(RESULTS / "simulate.md", md)
     return 0
 
