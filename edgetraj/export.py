@@ -254,8 +254,7 @@ def _versions() -> dict:
 def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samples: int = 128,
                calibration: str = "minmax", per_channel: bool = True,
                max_ade_increase: float = 0.02, streaming: bool = True, *, lstm: str = "dynamic",
-               fc: str = "dynamic",
-               threads: int = 2, log=None) -> dict:
+               fc: str = "dynamic", threads: int = 2, log=None) -> dict:
     """Export a run folder; returns the content of export.json.
 
     The accuracy gate never raises: a failing INT8 model is written and marked

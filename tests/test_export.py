@@ -282,3 +282,13 @@ def test_types_follow_cpu_flags_and_reduce_range_applies(exported_dir, trained_r
             onnx.load(str(exported_dir / "encoder.int8.onnx")).graph.initializer
             if t.data_type == onnx.TensorProto.INT8 and t.dims]
     assert max(int(np.abs(a.astype(np.int32)).max()) for a in full) == 127
+
+
+def test_same_run_same_bytes(trained_run, tmp_path):
+    from edgetraj.export import export_run
+
+    a = export_run(trained_run, tmp_path / "a", int8=True, streaming=False, calib_samples=4)
+    b = export_run(trained_run, tmp_path / "b", int8=True, streaming=False, calib_samples=4)
+    assert {k: v["sha256"] for k, v in a["files"].items()} == \
+        {k: v["sha256"] for k, v in b["files"].items()}
+    assert a["quantization"]["calib_data_sha256"] == b["quantization"]["calib_data_sha256"]
