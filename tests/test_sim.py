@@ -351,3 +351,40 @@ def test_every_frame_shows_the_road(busy):
     out, _ = busy
     rec = load_recording(out)
     assert min(_asphalt_share(rec.image_path(i)) for i in range(0, len(rec), 5)) > 0.1
+
+
+def _grid_osm() -> str:
+    """Four by four streets, a signalised junction and a zebra: a small town grid."""
+    rows = ['<?xml version="1.0" encoding="UTF-8"?>', '<osm version="0.6" generator="hand">']
+    for i in range(4):
+        for j in range(4):
+            tag = ('<tag k="highway" v="traffic_signals"/>' if (i, j) == (1, 1) else
+                   '<tag k="highway" v="crossing"/><tag k="crossing" v="zebra"/>'
+                   if (i, j) == (2, 1) else "")
+            rows.append(f'<node id="{1 + 4 * i + j}" lat="{48.1 + i * 0.0015:.4f}" '
+                        f'lon="{11.5 + j * 0.002:.4f}">{tag}</node>')
+    for k in range(8):
+        refs = [(k, j) for j in range(4)] if k < 4 else [(i, k - 4) for i in range(4)]
+        nds = "".join(f'<nd ref="{1 + 4 * i + j}"/>' for i, j in refs)
+        rows.append(f'<way id="{100 + k}">{nds}<tag k="highway" v="residential"/>'
+                    '<tag k="sidewalk" v="both"/></way>')
+    return "\n".join(rows + ["</osm>"]) + "\n"
+
+
+def test_osm_traffic_lights_are_simulated_and_drawn(tmp_path):
+    from edgetraj.sim.bev_renderer import SIGNAL_COLOURS
+
+    osm = tmp_path / "grid.osm"
+    osm.write_text(_grid_osm())
+    out = tmp_path / "rec"
+    simulate(out, osm=osm, frames=240, image_size=SMALL, seed=1)
+    assert inspect_recording(out)["usable"]
+    rec = load_recording(out)
+    shown = set()
+    for i in range(len(rec)):
+        img = cv2.imread(str(rec.image_path(i)))
+        for k, colour in enumerate(SIGNAL_COLOURS):
+            if np.all(img == colour, axis=2).sum() >= 6:
+                shown.add(k)
+    assert {0, 2} <= shown  # red and green stop-line bars appear
+

@@ -34,6 +34,7 @@ CAR_COLOURS = ((190, 190, 195), (40, 40, 45), (30, 30, 160), (90, 60, 140), (60,
 KIND_COLOURS = {1: None, 2: (235, 235, 235), 3: (30, 170, 235)}  # fast: car palette
 PERSON_COLOURS = ((40, 40, 200), (200, 60, 60), (40, 160, 200), (160, 40, 160), (30, 30, 30),
                   (60, 160, 60))
+SIGNAL_COLOURS = ((40, 40, 230), (30, 200, 240), (60, 200, 60))  # red, yellow, green
 PERSON_HEIGHT_M = 1.7
 PERSON_RADIUS_M = 0.3
 MAX_MAP_PIXELS = 120_000_000  # beyond this (large OSM extracts) the map is drawn coarser
@@ -214,6 +215,8 @@ class Renderer:
         ego = (ex, ey, th)
         for row, vid in zip(frame.vehicles.tolist(), frame.vehicle_ids, strict=True):
             self._vehicle(img, ego, row, self._vehicle_colour(vid, int(row[8])))
+        for row in frame.signals.tolist():
+            self._signal(img, ego, row)
         for row, pid in zip(frame.persons.tolist(), frame.person_ids, strict=True):
             self._person(img, ego, row, pid)
         self._vehicle(img, ego, (ex, ey, th, EGO_LENGTH_M, EGO_WIDTH_M, EGO_HEIGHT_M, 0, 0),
@@ -263,6 +266,14 @@ class Renderer:
                 off = side * (W2 - 0.3)
                 lamp = self._box(ego, cx - s * off, cy + c * off, h, -L2, -L2 + 0.3, 0.25, height)
                 cv2.fillPoly(img, [lamp], (30, 30, 255), cv2.LINE_AA, SHIFT)
+
+    def _signal(self, img, ego, row) -> None:
+        """A traffic light as a coloured bar across its lane at the stop line (on the road:
+        the camera sees the light from above, the bar says what it shows)."""
+        x, y, h, width, state = row
+        lamp = self._box(ego, x - 0.4 * math.cos(h), y - 0.4 * math.sin(h), h, -0.4, 0.4,
+                         width / 2 - 0.2, 0.0)
+        cv2.fillPoly(img, [lamp], SIGNAL_COLOURS[int(state)], cv2.LINE_AA, SHIFT)
 
     def _person(self, img, ego, row, pid: str) -> None:
         sc = px_per_m_at_height(PERSON_HEIGHT_M) * self.k

@@ -44,6 +44,9 @@ class Frame:
     persons: np.ndarray            # (M, 4) x, y, heading, on a crossing of the ego's route
     #                                (1: on a crossing over the ego's current or next edges)
     person_ids: list[str]
+    # (K, 5) stop lines of signalised lanes in view: x, y, heading, lane width, state
+    # (0 red, 1 yellow, 2 green); empty on networks without traffic lights (the ring)
+    signals: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
 
 
 @dataclass
@@ -259,6 +262,41 @@ def _retarget_osm_ego(traci, cfg: TrafficConfig, rng) -> None:
             continue
 
 
+class _Signals:
+    """Traffic lights: where each signalised lane ends (its stop line) and its colour now."""
+
+    STATE = {"r": 0.0, "R": 0.0, "s": 0.0, "u": 1.0, "y": 1.0, "Y": 1.0, "g": 2.0, "G": 2.0}
+
+    def __init__(self, traci):
+        self.traci = traci
+        self.lanes: dict[str, list[tuple[str, list[int], float, float, float, float]]] = {}
+        for tls in traci.trafficlight.getIDList():
+            by_lane: dict[str, list[int]] = {}
+            for i, links in enumerate(traci.trafficlight.getControlledLinks(tls)):
+                for link in links:
+                    if link and link[0] and not link[0].startswith(":"):
+                        by_lane.setdefault(link[0], []).append(i)
+            rows = []
+            for lane, idx in sorted(by_lane.items()):
+                shape = traci.lane.getShape(lane)
+                (x0, y0), (x1, y1) = shape[-2], shape[-1]
+                rows.append((lane, idx, x1, y1, math.atan2(y1 - y0, x1 - x0),
+                             traci.lane.getWidth(lane)))
+            self.lanes[tls] = rows
+
+    def state_near(self, cx: float, cy: float) -> np.ndarray:
+        out = []
+        for tls, rows in self.lanes.items():
+            near = [r for r in rows if math.hypot(r[2] - cx, r[3] - cy) < VIEW_RADIUS_M]
+            if not near:
+                continue
+            state = self.traci.trafficlight.getRedYellowGreenState(tls)
+            for _lane, idx, x, y, h, w in near:
+                # a lane is as open as its most open link (a green right turn on a red lane)
+                out.append((x, y, h, w, max(self.STATE.get(state[i], 0.0) for i in idx)))
+        return np.array(out, dtype=np.float64).reshape(-1, 5)
+
+
 def _crossings(net_file: str) -> dict[str, frozenset[str]]:
     """Pedestrian crossing edge -> the road edges it crosses (from the .net.xml)."""
     with open(net_file, encoding="utf-8") as f:
@@ -299,6 +337,7 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
             raise EdgetrajError("the ego could not be inserted (its start is blocked)")
     lanes = _LaneDirections(traci)
     crossings = _crossings(cfg.net_file)
+    signals = _Signals(traci)
     ego_path = _EgoPath(traci.vehicle.getPosition(EGO_ID), traci.vehicle.getAngle(EGO_ID))
     n_steps = (cfg.frames - 1) * cfg.steps_per_frame + 1
     tr = {k: np.zeros(n_steps) for k in ("t", "x", "y", "heading", "s", "speed_sumo")}
@@ -392,7 +431,8 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
             step=k, time_s=t, ego=np.array([cx, cy, heading, tr["speed_sumo"][k]]),
             leader_gap_m=float(gap),
             vehicles=np.array(vehicles, dtype=np.float64).reshape(-1, 9), vehicle_ids=vids,
-            persons=np.array(persons, dtype=np.float64).reshape(-1, 4), person_ids=pids))
+            persons=np.array(persons, dtype=np.float64).reshape(-1, 4), person_ids=pids,
+            signals=signals.state_near(cx, cy)))
         if len(chunk) >= 20:
             conn.send(("frames", chunk))
             chunk = []
