@@ -213,10 +213,10 @@ class Renderer:
         img = cv2.warpAffine(st.image, M, (self.w, self.h), flags=cv2.INTER_LINEAR,
                              borderMode=cv2.BORDER_CONSTANT, borderValue=GRASS)
         ego = (ex, ey, th)
+        for row in frame.signals.tolist():  # on the road surface, under the vehicles
+            self._signal(img, ego, row)
         for row, vid in zip(frame.vehicles.tolist(), frame.vehicle_ids, strict=True):
             self._vehicle(img, ego, row, self._vehicle_colour(vid, int(row[8])))
-        for row in frame.signals.tolist():
-            self._signal(img, ego, row)
         for row, pid in zip(frame.persons.tolist(), frame.person_ids, strict=True):
             self._person(img, ego, row, pid)
         self._vehicle(img, ego, (ex, ey, th, EGO_LENGTH_M, EGO_WIDTH_M, EGO_HEIGHT_M, 0, 0),
