@@ -3,8 +3,11 @@
 The recipe (measured before any code was written; see docs/export.md):
 - `quant_pre_process` first: without it the LSTM weights are not constants and extra Q/DQ
   nodes appear;
-- static QDQ for Conv / Gemm / MatMul, calibrated on real frames of the training split
-  (random tensors give misleading ranges);
+- static QDQ for the convs, calibrated on real frames of the training split (random
+  tensors give misleading ranges);
+- the fully connected layers: `fc="dynamic"` (default) as DynamicQuantizeMatMul (int8
+  weights, input range per call; static 8-bit FC activations cost +1.7 % ADE on Level 2),
+  `fc="static"` as QGemm. See FC_CHOICES. The trajectory layer stays FP32;
 - U8 activations with (per-channel) S8 weights: MLAS's fast U8S8 kernels. S8 activations
   need `session.qdqisint8allowed=1` and ran 6-12x slower. `reduce_range` (7-bit weights)
   only where the CPU lacks VNNI: without it U8S8 uses vpmaddubsw, whose 16-bit
