@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -c constraints.txt -e '.[train,sim,dev]'
+	$(BIN)/pip install -q -c constraints.txt -e '.[train,sim,dev,report]'
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -20,8 +20,10 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check edgetraj tests benchmarks scripts
 	$(BIN)/python -m pytest -q
+	$(BIN)/python benchmarks/ci_latency.py
 
 bench: $(STAMP)
+	$(BIN)/pip install -q -c constraints.txt -e '.[bench]'
 	$(BIN)/python benchmarks/run_latency.py
 
 clean:

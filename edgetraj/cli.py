@@ -328,5 +328,20 @@ def ablate(data, lstm_layers, seeds, out, config_path, overrides, quick, no_int8
     click.echo(f"wrote {Path(out) / 'ablation.md'}, ablation.json, ablation.png")
 
 
+@cli.command()
+@click.option("--run", "run", required=True, type=click.Path(), help="Run folder from train.")
+@click.option("--data", "data", multiple=True, required=True, type=click.Path())
+@click.option("--int8-model", type=click.Path(), help="Exported INT8 window model to compare.")
+@click.option("--out", default="report", show_default=True, type=click.Path())
+def report(run, data, int8_model, out):
+    """Safety metrics per scenario tag and the results figures for one run."""
+    from edgetraj.report import format_safety, make_report
+
+    rep = make_report(run, list(data), out, int8_model)
+    click.echo(format_safety(rep))
+    click.echo(f"wrote {out}: safety.json, safety.md, paths.png, speed_profile.png"
+               + (", int8_error.png" if int8_model else ""))
+
+
 def main() -> None:
     cli(prog_name="edgetraj")
