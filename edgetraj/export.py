@@ -85,9 +85,23 @@ def _wrappers(net, cfg):
 
         def forward(self, frames: torch.Tensor) -> torch.Tensor:
             x = frames.reshape(-1, h, w // k, k * 3).permute(0, 3, 1, 2).float()
-            x = self.stem_act(self.patch(x))
-            return self.fc(self.pool(self.convs(x)))
+            x = self.convs(self.stem_act(self.patch(x)))
+            if nhwc_flatten:  # squeeze conv + ReLU, flattened in NHWC order (see below)
+                x = self.pool[1](self.pool[0](x)).permute(0, 2, 3, 1).flatten(1)
+            else:
+                x = self.pool(x)
+            return self.fc(x)
 
+    # With the squeeze + flatten head, flatten in NHWC order and permute the first FC layer's
+    # input columns to match: ORT runs the convs channels-last, so an NCHW flatten costs a
+    # Transpose, whereas the NHWC permute cancels against ORT's own layout transpose.
+    nhwc_flatten = isinstance(enc.pool[0], nn.Conv2d)
+    if nhwc_flatten:
+        fc0 = enc.fc[0]
+        c = enc.pool[0].out_channels
+        with torch.no_grad():
+            fc0.weight.copy_(fc0.weight.view(fc0.out_features, c, -1).transpose(1, 2)
+                             .reshape(fc0.out_features, -1))
     encoder = Encoder().eval()
 
     # Fold the de-normalisation (x * target_std + target_mean) into the trajectory layer:
