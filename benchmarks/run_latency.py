@@ -152,7 +152,9 @@ def markdown(report: dict) -> str:
         "`make_session(spinning=True)` spins during a run and stops when it returns "
         "(`session.force_spinning_stop`). Spinning buys a lower p50 and, on a machine shared "
         "with other work, costs a much longer tail, which is why the comparison above runs with "
-        "it off. OpenVINO and torch are not in this pass.", "",
+        "it off. OpenVINO and torch are not in this pass. Under load (see the load average "
+        "in its last lines) spinning threads are preempted mid-run and this pass's figures, "
+        "ratios included, say more about the neighbours than about the models.", "",
         format_markdown(report["bench_spinning_on"]) if report.get("bench_spinning_on")
         else "not run", "",
         "## Goals of the export issue", "",

@@ -412,22 +412,18 @@ def torch_runner(run, threads: int, batch: int, pool: InputPool) -> Runner:
 
 
 def openvino_runner(path, threads: int, batch: int, pool: InputPool) -> Runner:
-    """OpenVINO's CPU plugin on the same ONNX file, default precision (bf16 where AMX is)."""
+    """OpenVINO's CPU plugin on the same ONNX file, default precision (bf16 where AMX is).
+
+    The file is checked and its shapes resolved through ORT first, so a bad file gets the
+    same one-line errors as everywhere else and both runtimes see the same tensors."""
     import openvino as ov
 
-    core = ov.Core()
-    compiled = core.compile_model(str(path), "CPU", {
-        "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1})
-    inputs = compiled.inputs
-    imgs = [p for p in inputs if p.get_element_type() == ov.Type.u8]
-    if len(imgs) != 1 or imgs[0].get_partial_shape().rank.get_length() != 5:
-        raise EdgetrajError(f"{path}: not a window model with an image-sequence input")
-    # Shapes come from the same ORT-side resolution so both runtimes see the same tensors.
     from edgetraj.runtime.session import make_session
 
     sess = make_session(path, threads=1, optimization="disable")
     meta = _metadata(sess)
-    img = _image_input(path, sess, 5, "a window model with an image-sequence input")
+    img = _image_input(path, sess, 5, "a window model with an image-sequence input "
+                       "(uint8 (batch, n, H, W, 3))")
     shape = _resolve(path, img, [batch] + _meta_dims(meta, "edgetraj.n_past",
                                                      "edgetraj.image_height",
                                                      "edgetraj.image_width") + [3],
@@ -438,6 +434,12 @@ def openvino_runner(path, threads: int, batch: int, pool: InputPool) -> Runner:
     del sess
     feeds = [{img.name: frames[i], **{k: v[i] for k, v in side.items()}}
              for i in range(pool.size)]
+    try:
+        compiled = ov.Core().compile_model(os.fspath(path), "CPU", {
+            "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1})
+    except Exception as e:  # OpenVINO raises RuntimeError with a multi-line story
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise EdgetrajError(f"{path}: OpenVINO cannot compile it: {first[:300]}") from e
     req = compiled.create_infer_request()
 
     def prop(name):

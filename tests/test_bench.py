@@ -317,7 +317,7 @@ def test_torch_eager_baseline_runs_beside_onnx(models, trained_run):
     assert t["torch_threads"] == 1
 
 
-def test_openvino_is_skipped_with_a_note_or_run(models):
+def test_openvino_is_skipped_with_a_note_or_run(models, odd_models):
     r = run_bench([models["model.fp32"]], openvino=[models["model.fp32"]], **FAST)
     try:
         import openvino  # noqa: F401
@@ -326,6 +326,9 @@ def test_openvino_is_skipped_with_a_note_or_run(models):
         assert "skipped" in format_table(r)
     else:
         assert r["models"][1]["kind"] == "openvino" and r["models"][1]["runs"] == FAST["runs"]
+        assert r["models"][1]["input_shape"] == r["models"][0]["input_shape"]
+        with pytest.raises(EdgetrajError, match="not a window model"):
+            run_bench([], openvino=[odd_models["float_input"]], **FAST)
 
 
 # --------------------------------------------------------------------------- soak
