@@ -9,10 +9,9 @@ comment where its numbers come from and which ones are assumptions.
 
 from __future__ import annotations
 
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-
-import tomllib
 
 from edgetraj.errors import EdgetrajError
 
