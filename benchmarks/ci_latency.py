@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
                 ratio = r["models"][1]["ratio_per_round_median"]
                 ratios.append(ratio)
                 print(format_table(r), flush=True)
-                verdict = "PASS" if ratio < args.max_ratio else "not faster"
+                verdict = "PASS" if ratio < args.max_ratio else f"not below {args.max_ratio}"
                 print(f"ci_latency: attempt {attempt}/{args.attempts}: INT8/FP32 median "
                       f"per-round ratio {ratio:.3f} (p50 ratio {r['models'][1]['ratio_p50']:.3f})"
                       f" -> {verdict}", flush=True)
@@ -65,10 +65,9 @@ def main(argv: list[str] | None = None) -> int:
         except EdgetrajError as e:
             print(f"ci_latency: error: {e}", file=sys.stderr)
             return 2
-    print(f"ci_latency: FAIL: INT8 was not faster than FP32 on the window model in "
-          f"{args.attempts} interleaved attempts (median per-round ratios "
-          f"{', '.join(f'{x:.3f}' for x in ratios)}; must be < {args.max_ratio})",
-          file=sys.stderr)
+    print(f"ci_latency: FAIL: INT8/FP32 on the window model was not below {args.max_ratio} "
+          f"(INT8 not faster enough) in {args.attempts} interleaved attempts (median per-round "
+          f"ratios {', '.join(f'{x:.3f}' for x in ratios)})", file=sys.stderr)
     return 1
 
 
