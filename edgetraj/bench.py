@@ -246,15 +246,15 @@ class InputPool:
                 if len(f) < n:
                     raise EdgetrajError(f"{self.data}: {len(f)} frames, fewer than the "
                                         f"model's window of {n}")
-                starts = np.arange(len(f) - n + 1)
+                n_starts = len(f) - n + 1  # batch k holds windows k*b ... k*b+b-1 (wrapping)
                 self._cache[key] = [
                     np.ascontiguousarray(np.stack([f[s:s + n] for s in
-                                                   np.roll(starts, -k * b)[:b] % len(starts)]))
+                                                   (np.arange(b) + k * b) % n_starts]))
                     for k in range(self.size)]
         return self._cache[key]
 
     def frames(self, shape: tuple[int, ...]) -> list[np.ndarray]:
-        """uint8 (B, H, W, 3): the newest frame of each window of `windows`."""
+        """uint8 (B, H, W, 3) single frames: consecutive frames of the recording, or noise."""
         key = ("frame", shape)
         if key not in self._cache:
             b, h, w, _ = shape

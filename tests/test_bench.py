@@ -187,6 +187,9 @@ def test_real_frames_from_a_recording(models, synthetic_recording):
     frames = load_frames(load_recording(synthetic_recording), 64, 48)
     assert np.array_equal(wins[0][0], frames[0:3]) and np.array_equal(wins[0][1], frames[1:4])
     assert np.array_equal(wins[1][0], frames[2:5])
+    big = InputPool(batch=100, data=synthetic_recording).windows((100, 3, 48, 64, 3))
+    assert big[0].shape == (100, 3, 48, 64, 3)  # more windows than the recording has: wraps
+    assert np.array_equal(big[0][78], frames[0:3])  # 80 frames -> 78 windows
     r = run_bench([models["model.fp32"]], data=synthetic_recording, **FAST)
     assert r["settings"]["inputs"].startswith("recording")
 
