@@ -96,25 +96,13 @@ def _int8_metrics(run_dir: Path, export_dir: Path, ds, w) -> dict:
     """Export the run (FP32 + INT8 window model) and evaluate INT8 through ONNX Runtime."""
     from edgetraj import metrics
     from edgetraj.export import export_run
-    from edgetraj.runtime.session import make_session
+    from edgetraj.report import onnx_predict
 
     info = export_run(run_dir, export_dir, int8=True, streaming=False, max_ade_increase=1e9)
-    sess = make_session(str(export_dir / "model.int8.onnx"))
-    preds = []
-    for s in range(0, len(w), 64):
-        idx = np.arange(s, min(s + 64, len(w)))
-        feeds = {"frames": ds.frames[w.frame_idx[idx]]}
-        if any(i.name == "odometry" for i in sess.get_inputs()):
-            feeds["odometry"] = w.odometry[idx]
-        preds.append(sess.run(["trajectory"], feeds)[0])
-    pred = np.concatenate(preds).reshape(len(w), -1, 2)
-    macs = None
-    try:
-        from edgetraj.budget import count_model
+    pred = onnx_predict(export_dir / "model.int8.onnx", ds, w)
+    from edgetraj.budget import count_model
 
-        macs = int(count_model(export_dir / "model.fp32.onnx").total_macs)
-    except Exception:  # the count is a nice-to-have column, not the point of the ablation
-        macs = None
+    macs = int(count_model(export_dir / "model.fp32.onnx").total_macs)
     return metrics.summary(pred, w.target) | {"stops": stop_metrics(pred, w), "window_macs": macs,
                                               "export_ok": info.get("accuracy", {}).get("passed")}
 

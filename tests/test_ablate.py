@@ -29,3 +29,17 @@ def test_ablation_table_and_json(synthetic_recording, tmp_path):
 def test_bad_depth_list():
     r = CliRunner().invoke(cli, ["ablate", "--data", "x", "--lstm-layers", "one"])
     assert r.exit_code == 2 and "--lstm-layers" in r.output
+
+
+def test_ablation_int8_column(trained_run, synthetic_recording, tmp_path):
+    """One variant, one seed, through export: INT8 metrics and the MAC count are filled in."""
+    from conftest import TINY_OVERRIDES
+
+    from edgetraj.ablate import run_ablation
+
+    r = run_ablation({"syn": [synthetic_recording]}, tmp_path / "abl", lstm_layers=(1,),
+                     seeds=1, overrides=TINY_OVERRIDES + ["train.epochs=1"], progress=False)
+    v = r["levels"]["syn"]["variants"]["1"]
+    assert v["int8_ade_m"] is not None and v["int8_ade_m"] > 0
+    assert v["window_macs"] > 0
+    assert "INT8 ADE m" in (tmp_path / "abl" / "ablation.md").read_text()
