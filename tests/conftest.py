@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import shutil
 from pathlib import Path
 
@@ -103,6 +104,9 @@ def recording_copy(synthetic_recording, tmp_path) -> Path:
 @pytest.fixture
 def reference_table() -> Path:
     if not REFERENCE_TABLE.is_file():
+        # CI always has ../shared beside the checkout: there the real sample must be read
+        if os.environ.get("CI"):
+            pytest.fail(f"reference sample not found at {REFERENCE_TABLE} (CI must have it)")
         pytest.skip(f"reference sample not found at {REFERENCE_TABLE}")
     return REFERENCE_TABLE
 
