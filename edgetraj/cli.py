@@ -335,12 +335,17 @@ def ablate(data, lstm_layers, seeds, out, config_path, overrides, quick, no_int8
 @click.option("--out", default="report", show_default=True, type=click.Path())
 def report(run, data, int8_model, out):
     """Safety metrics per scenario tag and the results figures for one run."""
+    from pathlib import Path
+
     from edgetraj.report import format_safety, make_report
 
     rep = make_report(run, list(data), out, int8_model)
     click.echo(format_safety(rep))
-    click.echo(f"wrote {out}: safety.json, safety.md, paths.png, speed_profile.png"
-               + (", int8_error.png" if int8_model else ""))
+    written = sorted(p.name for p in Path(out).iterdir() if not p.name.startswith("."))
+    click.echo(f"wrote {out}: {', '.join(written)}")
+    if rep["speed_profile"] is None:
+        click.echo("no speed profile: the test split has no window in which the ego stops",
+                   err=True)
 
 
 def main() -> None:

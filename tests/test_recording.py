@@ -112,3 +112,19 @@ def test_folder_with_two_tables_is_ambiguous(tmp_path, reference_table):
 
 def test_required_columns_match_the_paper():
     assert REQUIRED_COLUMNS[0] == "Frame" and REQUIRED_COLUMNS[-1] == "ImageName"
+
+
+def test_written_files_get_the_usual_permissions(tmp_path):
+    import os
+
+    from edgetraj.atomic import atomic_directory, write_text
+
+    old = os.umask(0o022)
+    try:
+        write_text(tmp_path / "a.txt", "x")
+        with atomic_directory(tmp_path / "d") as d:
+            (d / "f").write_text("y")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755
