@@ -295,11 +295,9 @@ def _float_feeds(path, sess, skip: set, batch: int, n: int, pool: InputPool) -> 
 # --------------------------------------------------------------------------- runners
 
 
-def window_runner(path, threads: int, batch: int, pool: InputPool, spinning: bool) -> Runner:
-    """An ONNX window model: uint8 frames (B, n, H, W, 3) [+ float side inputs]."""
-    from edgetraj.runtime.session import describe_options, make_session
-
-    sess = make_session(path, threads=threads, spinning=spinning)
+def _window_feeds(path, sess, batch: int, pool: InputPool):
+    """Metadata, the resolved (batch, n, H, W, 3) input shape and one feed dict per pool
+    entry, for a window model (ORT and OpenVINO runners see the same tensors)."""
     meta = _metadata(sess)
     img = _image_input(path, sess, 5, "a window model with an image-sequence input "
                        "(uint8 (batch, n, H, W, 3))")
@@ -312,6 +310,15 @@ def window_runner(path, threads: int, batch: int, pool: InputPool, spinning: boo
     side = _float_feeds(path, sess, {img.name}, batch, shape[1], pool)
     feeds = [{img.name: frames[i], **{k: v[i] for k, v in side.items()}}
              for i in range(pool.size)]
+    return meta, shape, feeds
+
+
+def window_runner(path, threads: int, batch: int, pool: InputPool, spinning: bool) -> Runner:
+    """An ONNX window model: uint8 frames (B, n, H, W, 3) [+ float side inputs]."""
+    from edgetraj.runtime.session import describe_options, make_session
+
+    sess = make_session(path, threads=threads, spinning=spinning)
+    meta, shape, feeds = _window_feeds(path, sess, batch, pool)
     run = sess.run
     return Runner(Path(path).name, "onnxruntime", lambda i: run(None, feeds[i]), {
         "path": str(path), "input_shape": list(shape), "precision": meta.get("edgetraj.precision"),
@@ -421,19 +428,8 @@ def openvino_runner(path, threads: int, batch: int, pool: InputPool) -> Runner:
     from edgetraj.runtime.session import make_session
 
     sess = make_session(path, threads=1, optimization="disable")
-    meta = _metadata(sess)
-    img = _image_input(path, sess, 5, "a window model with an image-sequence input "
-                       "(uint8 (batch, n, H, W, 3))")
-    shape = _resolve(path, img, [batch] + _meta_dims(meta, "edgetraj.n_past",
-                                                     "edgetraj.image_height",
-                                                     "edgetraj.image_width") + [3],
-                     ["batch", "edgetraj.n_past", "edgetraj.image_height",
-                      "edgetraj.image_width"])
-    frames = pool.windows(shape)
-    side = _float_feeds(path, sess, {img.name}, batch, shape[1], pool)
+    meta, shape, feeds = _window_feeds(path, sess, batch, pool)
     del sess
-    feeds = [{img.name: frames[i], **{k: v[i] for k, v in side.items()}}
-             for i in range(pool.size)]
     try:
         compiled = ov.Core().compile_model(os.fspath(path), "CPU", {
             "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1})
