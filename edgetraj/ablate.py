@@ -167,6 +167,13 @@ def bar_chart(r: dict, path: Path) -> None:
     vmax = vmax * 1.15 or 1.0
     y_of = lambda v: int(H - pad - (H - 2 * pad) * v / vmax)  # noqa: E731
     cv2.line(img, (60, H - pad), (W - 10, H - pad), (0, 0, 0), 1)
+    cv2.line(img, (60, pad), (60, H - pad), (0, 0, 0), 1)
+    step = max(0.1, round(vmax / 5, 1))
+    for k in range(int(vmax / step) + 1):  # y ticks: the chart must be readable on its own
+        y = y_of(k * step)
+        cv2.line(img, (56, y), (60, y), (0, 0, 0), 1)
+        cv2.putText(img, f"{k * step:.1f}", (14, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    (0, 0, 0), 1)
     cv2.putText(img, "ADE (m), test split", (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
     for li, level in enumerate(levels):
         lv = r["levels"][level]
