@@ -43,3 +43,14 @@ def fresh_export(run: Path, out: Path, streaming: bool = True) -> dict:
     from edgetraj.export import export_run
 
     return export_run(run, out, int8=True, streaming=streaming, calib_samples=16)
+
+
+def cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo ("unknown" elsewhere), for results files."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"

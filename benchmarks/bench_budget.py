@@ -30,14 +30,9 @@ MODELS = ("model.fp32.onnx", "model.int8.onnx", "encoder.int8.onnx", "temporal.i
 
 
 def _machine() -> dict:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from _fixtures import cpu_model
+
+    cpu = cpu_model()
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
             "load_average_1m": os.getloadavg()[0]}
 

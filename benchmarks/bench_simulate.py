@@ -35,14 +35,9 @@ def _cpu_s() -> float:
 
 
 def _machine() -> dict:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from _fixtures import cpu_model
+
+    cpu = cpu_model()
     import cv2
     import libsumo
 
