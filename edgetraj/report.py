@@ -173,8 +173,7 @@ def make_report(run: Path, data, out: Path, int8_model: Path | None = None) -> d
     from edgetraj.recording import load_recording
     from edgetraj.train import load_run, predict
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = Path(out)  # created by the first (atomic) write, after every input has loaded
     model, cfg, _ = load_run(run)
     ds = load_dataset(list(data), cfg.data)
     w = ds.split("test")

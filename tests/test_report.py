@@ -33,3 +33,15 @@ def test_onnx_predict_matches_torch_in_fp32(trained_run, exported_dir, synthetic
     w = ds.split("test")
     np.testing.assert_allclose(onnx_predict(exported_dir / "model.fp32.onnx", ds, w),
                                predict(model, ds, w), atol=1e-3)
+
+
+def test_bad_int8_model_is_one_line_and_writes_nothing(trained_run, synthetic_recording,
+                                                       tmp_path):
+    bad = tmp_path / "model.int8.onnx"
+    bad.write_text("not a model")
+    out = tmp_path / "report"
+    r = CliRunner().invoke(cli, ["report", "--run", str(trained_run), "--data",
+                                 str(synthetic_recording), "--int8-model", str(bad),
+                                 "--out", str(out)])
+    assert r.exit_code == 2 and "model.int8.onnx" in r.output
+    assert not out.exists()
