@@ -7,6 +7,7 @@ split in FP32 (torch) and, with `int8`, exported and evaluated in INT8 through O
 
 from __future__ import annotations
 
+import shutil
 import time
 from pathlib import Path
 
@@ -67,8 +68,6 @@ def run_ablation(levels: dict[str, list], out: str | Path, lstm_layers=(1, 2, 3,
                 cfg.train.seed = seed
                 if not (run_dir / "run.json").is_file():
                     if run_dir.exists():
-                        import shutil
-
                         shutil.rmtree(run_dir)  # an interrupted earlier attempt
                     train(paths, run_dir, cfg, progress=False, log=lambda m: None)
                 model, _, meta = load_run(run_dir)

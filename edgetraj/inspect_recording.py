@@ -6,7 +6,7 @@ from collections import Counter
 
 import numpy as np
 
-from edgetraj.recording import TAGS, load_recording
+from edgetraj.recording import TAGS, Problem, load_recording
 
 STOPPED_MS = 0.1  # below this speed (m/s) the ego counts as standing
 
@@ -21,7 +21,9 @@ def inspect_recording(path) -> dict:
     if present:
         import cv2  # only decode headers of a sample: a full decode is train's job
 
-        for i in [i for i in range(len(rec)) if i not in set(missing)][:: max(1, present // 50)]:
+        missing_set = set(missing)
+        present_rows = [i for i in range(len(rec)) if i not in missing_set]
+        for i in present_rows[:: max(1, present // 50)]:
             if cv2.imread(str(rec.image_path(i)), cv2.IMREAD_REDUCED_GRAYSCALE_8) is None:
                 unreadable.append(i)
     if missing and not present:
@@ -67,8 +69,6 @@ def inspect_recording(path) -> dict:
 
 
 def _p(kind, message, row):
-    from edgetraj.recording import Problem
-
     return Problem(kind, message, row, fatal=False)
 
 
