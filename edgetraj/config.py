@@ -58,6 +58,9 @@ class ModelConfig:
     # Optional odometry (speed m/s, yaw rate rad/s per past frame) fused before the LSTM.
     # Off by default: the paper's claim is images only.
     odometry: bool = False
+    # "ctrv": learn a correction to a constant-turn-rate extrapolation of the last odometry
+    # sample (needs odometry); "none": learn the whole trajectory (the paper's setting).
+    prior: str = "none"
 
 
 @dataclass
@@ -181,6 +184,8 @@ def validate(cfg: Config) -> None:
         (len(m.conv_channels) == len(m.conv_strides), "model.conv_channels and conv_strides differ in length"),
         (1 <= m.lstm_layers <= 8, "model.lstm_layers must be 1..8"),
         (0 <= m.lstm_dropout < 1 and 0 <= m.fc_dropout < 1, "dropouts must be in [0, 1)"),
+        (m.prior in ("none", "ctrv"), "model.prior must be none or ctrv"),
+        (m.prior == "none" or m.odometry, "model.prior = ctrv needs model.odometry = true"),
         (t.optimizer in ("adam", "nadam"), "train.optimizer must be adam or nadam"),
         (t.batch_size >= 1 and t.epochs >= 1, "train.batch_size and train.epochs must be >= 1"),
         (t.window_group >= 1, "train.window_group must be >= 1"),

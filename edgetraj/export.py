@@ -104,12 +104,8 @@ def _wrappers(net, cfg):
                              .reshape(fc0.out_features, -1))
     encoder = Encoder().eval()
 
-    # Fold the de-normalisation (x * target_std + target_mean) into the trajectory layer:
-    # two float ops fewer in every model, which counts in the streaming head.
-    last = net.temporal.head[-1]
-    with torch.no_grad():
-        last.weight.mul_(net.target_std[:, None])
-        last.bias.mul_(net.target_std).add_(net.target_mean)
+    # The exported models output metres: the de-normalisation goes into the last layer.
+    net.fold_denormalisation_()
 
     class Temporal(nn.Module):
         def __init__(self):

@@ -82,11 +82,18 @@ class FrameEncoder(nn.Module):
 
 
 class TemporalHead(nn.Module):
-    """n frame features (B, n, F) [+ odometry (B, n, 2)] -> 2H outputs (normalised units)."""
+    """n frame features (B, n, F) [+ odometry (B, n, 2)] -> 2H outputs (normalised units).
 
-    def __init__(self, m: ModelConfig, in_features: int, horizon: int):
+    With `model.prior = "ctrv"` the network learns a correction to a constant-turn-rate
+    extrapolation of the last odometry sample (speed, yaw rate) instead of the whole
+    trajectory: kinematics is exact for cruising and bends, so the images only have to
+    explain what kinematics cannot (braking for a pedestrian, moving off, a car ahead).
+    """
+
+    def __init__(self, m: ModelConfig, in_features: int, horizon: int, dt: float = 0.5):
         super().__init__()
         self.odometry = m.odometry
+        self.prior = m.prior
         self.lstm = nn.LSTM(in_features + (2 if m.odometry else 0), m.lstm_hidden,
                             num_layers=m.lstm_layers, batch_first=True,
                             dropout=m.lstm_dropout if m.lstm_layers > 1 else 0.0)
@@ -95,12 +102,33 @@ class TemporalHead(nn.Module):
             nn.Linear(m.head_fc1, m.head_fc2), nn.ReLU(inplace=True), nn.Dropout(m.fc_dropout),
             nn.Linear(m.head_fc2, 2 * horizon),
         )
+        if self.prior != "none":
+            self.register_buffer("offsets", dt * torch.arange(1, horizon + 1, dtype=torch.float32))
+            # the prior (metres) enters in the head's normalised units: 1 / target_std while
+            # training, 1 once the de-normalisation is folded into the last layer
+            self.register_buffer("prior_scale", torch.ones(2 * horizon))
+
+    def kinematic_prior(self, odometry: torch.Tensor) -> torch.Tensor:
+        """(B, n, 2) [speed m/s, yaw rate rad/s] -> (B, 2H) CTRV positions in the ego frame of
+        the last past frame (x forward, y left), metres: x = v sin(wt)/w, y = v (1-cos wt)/w."""
+        v, w = odometry[:, -1, 0:1], odometry[:, -1, 1:2]
+        a = w * self.offsets  # heading change at each offset, (B, H)
+        small = a.abs() < 1e-3
+        a_safe = torch.where(small, torch.ones_like(a), a)
+        t = self.offsets
+        # sin(a)/a and (1 - cos a)/a, with their series where a is ~0 (straight driving)
+        sx = torch.where(small, 1 - a * a / 6, torch.sin(a) / a_safe)
+        sy = torch.where(small, a / 2, (1 - torch.cos(a)) / a_safe)
+        return torch.stack([v * t * sx, v * t * sy], dim=-1).flatten(1)  # x1, y1, x2, ...
 
     def forward(self, features: torch.Tensor, odometry: torch.Tensor | None = None):
         if self.odometry:
             features = torch.cat([features, odometry], dim=-1)
         out, _ = self.lstm(features)
-        return self.head(out[:, -1])
+        y = self.head(out[:, -1])
+        if self.prior != "none":
+            y = y + self.kinematic_prior(odometry) * self.prior_scale
+        return y
 
 
 class TrajectoryNet(nn.Module):
@@ -115,7 +143,7 @@ class TrajectoryNet(nn.Module):
         d, m = cfg.data, cfg.model
         self.n_past, self.horizon = d.n_past, d.horizon
         self.encoder = FrameEncoder(m, d.image_width, d.image_height)
-        self.temporal = TemporalHead(m, self.encoder.out_features, d.horizon)
+        self.temporal = TemporalHead(m, self.encoder.out_features, d.horizon, d.dt)
         self.register_buffer("target_mean", torch.zeros(2 * d.horizon))
         self.register_buffer("target_std", torch.ones(2 * d.horizon))
 
@@ -134,6 +162,27 @@ class TrajectoryNet(nn.Module):
         windows share n-1 of their n frames, so this is what makes training affordable on a
         CPU; the result equals forward_normalised on the gathered frames (in eval mode)."""
         return self.temporal(self.encoder(unique_frames)[index], odometry)
+
+    @torch.no_grad()
+    def set_target_normalisation_(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Per-output mean/std of what the network learns (the target, or the target minus
+        the kinematic prior)."""
+        self.target_mean.copy_(mean)
+        self.target_std.copy_(std)
+        if self.temporal.prior != "none":
+            self.temporal.prior_scale.copy_(1.0 / std)
+
+    @torch.no_grad()
+    def fold_denormalisation_(self) -> None:
+        """Fold x * target_std + target_mean into the last layer (two float ops fewer in
+        every exported model, which counts in the streaming head); forward() is unchanged."""
+        last = self.temporal.head[-1]
+        last.weight.mul_(self.target_std[:, None])
+        last.bias.mul_(self.target_std).add_(self.target_mean)
+        if self.temporal.prior != "none":
+            self.temporal.prior_scale.fill_(1.0)
+        self.target_std.fill_(1.0)
+        self.target_mean.zero_()
 
 
 def build_model(cfg: Config) -> TrajectoryNet:

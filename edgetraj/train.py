@@ -131,8 +131,11 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
                             "(record more frames or lower data.n_past/horizon)")
     model = build_model(cfg)
     flat = tr.target.reshape(len(tr), -1)
-    model.target_mean.copy_(torch.from_numpy(flat.mean(0)))
-    model.target_std.copy_(torch.from_numpy(np.maximum(flat.std(0), 1e-2)))
+    if cfg.model.prior != "none":  # normalise what the network learns: the correction
+        with torch.no_grad():
+            flat = flat - model.temporal.kinematic_prior(torch.from_numpy(tr.odometry)).numpy()
+    model.set_target_normalisation_(torch.from_numpy(flat.mean(0)),
+                                    torch.from_numpy(np.maximum(flat.std(0), 1e-2)))
     opt = make_optimizer(model, cfg)
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.json")

@@ -259,6 +259,25 @@ def test_odometry_models_take_a_second_input(synthetic_recording, tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["export.json", "model.fp32.onnx"]
 
 
+def test_kinematic_prior_models_export_with_parity(synthetic_recording, tmp_path):
+    """model.prior = ctrv adds the CTRV extrapolation (Sin/Cos/Where on the odometry) after
+    the folded de-normalisation: the ONNX models still match torch and each other."""
+    from conftest import tiny_config
+
+    from edgetraj.export import export_run
+    from edgetraj.train import train
+
+    run = tmp_path / "run"
+    train([synthetic_recording], run,
+          tiny_config("model.odometry=true", "model.prior=ctrv", "train.epochs=1"),
+          progress=False, log=lambda m: None)
+    r = export_run(run, tmp_path / "exp", int8=True, streaming=True, calib_samples=4)
+    assert r["status"] == "ok", r["failure"]
+    assert r["parity"]["torch_vs_fp32_batch3_max_abs_m"] < 1e-4
+    assert r["parity"]["streaming_vs_window_fp32_max_abs_m"] < 1e-5
+    assert r["files"]["model.fp32.onnx"]["nodes"]["Sin"] == 1
+
+
 def test_types_follow_cpu_flags_and_reduce_range_applies(exported_dir, trained_run, tmp_path):
     import onnx
     from onnx import numpy_helper

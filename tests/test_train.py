@@ -198,3 +198,50 @@ def test_batch_order_covers_every_window_once():
     flat = np.concatenate(batches)
     assert sorted(flat.tolist()) == list(range(23))
     assert [len(b) for b in batches] == [10, 10, 3]
+
+
+def test_kinematic_prior_is_constant_turn_rate_and_the_network_learns_a_correction():
+    """model.prior = ctrv: with a zero correction the model outputs the CTRV extrapolation of
+    the last odometry sample; straight driving (w ~ 0) is continuous with turning."""
+    import numpy as np
+    import torch
+    from conftest import tiny_config
+
+    from edgetraj.model import build_model
+
+    cfg = tiny_config("model.odometry=true", "model.prior=ctrv")
+    net = build_model(cfg).eval()
+    v, w = 8.0, 0.3
+    odo = torch.tensor([[[5.0, 0.0]] * (cfg.data.n_past - 1) + [[v, w]],
+                        [[0.0, 0.0]] * (cfg.data.n_past - 1) + [[v, 1e-6]]])
+    prior = net.temporal.kinematic_prior(odo).numpy().reshape(2, -1, 2)
+    t = cfg.data.dt * np.arange(1, cfg.data.horizon + 1)
+    np.testing.assert_allclose(prior[0, :, 0], v / w * np.sin(w * t), rtol=1e-5)
+    np.testing.assert_allclose(prior[0, :, 1], v / w * (1 - np.cos(w * t)), rtol=1e-5)
+    np.testing.assert_allclose(prior[1, :, 0], v * t, rtol=1e-5)
+    assert np.all(np.abs(prior[1, :, 1]) < 1e-4)
+
+    # zero correction -> the prior itself, in metres, before and after folding for export
+    with torch.no_grad():
+        net.temporal.head[-1].weight.zero_()
+        net.temporal.head[-1].bias.zero_()
+    net.set_target_normalisation_(torch.zeros(2 * cfg.data.horizon),
+                                  torch.full((2 * cfg.data.horizon,), 0.5))
+    n, h, wd = cfg.data.n_past, cfg.data.image_height, cfg.data.image_width
+    frames = torch.randint(0, 255, (2, n, h, wd, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        np.testing.assert_allclose(net(frames, odo).numpy().reshape(2, -1, 2), prior, atol=1e-5)
+        net.fold_denormalisation_()
+        np.testing.assert_allclose(net(frames, odo).numpy().reshape(2, -1, 2), prior, atol=1e-5)
+
+
+def test_prior_needs_odometry():
+    import pytest
+    from conftest import tiny_config
+
+    from edgetraj.errors import EdgetrajError
+
+    with pytest.raises(EdgetrajError, match="needs model.odometry"):
+        tiny_config("model.prior=ctrv")
+    with pytest.raises(EdgetrajError, match="none or ctrv"):
+        tiny_config("model.odometry=true", "model.prior=cv")
