@@ -38,7 +38,7 @@ OPSET = 17
 EXPORT_BATCH = 2  # a batch-1 example can freeze the batch dimension at 1; test 1 and 3
 PARITY_TOLERANCE_M = 1e-3  # FP32 ONNX vs torch, and streaming vs window: "tiny"
 ARTEFACTS = ("model.fp32.onnx", "model.int8.onnx", "encoder.fp32.onnx", "encoder.int8.onnx",
-             "temporal.fp32.onnx", "temporal.int8.onnx")
+             "temporal.fp32.onnx", "temporal.int8.onnx", "step.fp32.onnx", "step.int8.onnx")
 CALIB_SEED = 0
 
 
@@ -125,20 +125,95 @@ def _wrappers(net, cfg):
             return self.head(feats, odometry)
 
     temporal = Temporal().eval()
-    return Window(temporal).eval(), encoder, temporal
+    return Window(temporal).eval(), encoder, temporal, _step_module(encoder, net.temporal, n)
+
+
+# The step model's recurrent gemms are named after this module attribute: quantize.py keeps
+# them out of static quantization and treats them like the LSTM (see quantize.recurrent_gemms).
+CELLS = "lstm_cells"
+
+
+def _step_module(encoder, temporal, n: int):
+    """The streaming step: one new frame + the recurrent state -> trajectory + next state.
+
+    The window model runs its LSTM from a zero state over the last n frames, so a stream
+    cannot carry one LSTM state from push to push. But every frame is step k of exactly n
+    windows (those ending at it and the n-1 after), so the step keeps the n-1 unfinished runs'
+    states (per layer h and c, rows ordered by steps done), starts a new run from zero, moves
+    all n one time step with the new frame's feature (one batch-n step, not n batch-1 steps),
+    and the run that now has n steps is the window ending at this frame: its last hidden state
+    goes through the head. Same arithmetic per run as the window (checked by the parity
+    check), in one session run instead of an encoder run plus an n-step LSTM run.
+
+    The LSTM time step is written as one Gemm per layer on [x, h] plus the gate functions:
+    ORT's LSTM kernels cost 30-45 us per call whatever the sequence length (weights are
+    re-processed each call), a prepacked Gemm on the same weights a few us.
+    """
+    import torch
+    from torch import nn
+
+    lstm = temporal.lstm
+    hid, layers = lstm.hidden_size, lstm.num_layers
+    # torch's gate order is i, f, g, o; put the three sigmoid gates first: i, f, o | g
+    order = torch.cat([torch.arange(0, 2 * hid), torch.arange(3 * hid, 4 * hid),
+                       torch.arange(2 * hid, 3 * hid)])
+
+    class Cell(nn.Module):
+        def __init__(self, layer: int):
+            super().__init__()
+            w_ih = getattr(lstm, f"weight_ih_l{layer}").detach()
+            w_hh = getattr(lstm, f"weight_hh_l{layer}").detach()
+            bias = getattr(lstm, f"bias_ih_l{layer}").detach() + \
+                getattr(lstm, f"bias_hh_l{layer}").detach()
+            self.gates = nn.Linear(w_ih.shape[1] + hid, 4 * hid)
+            with torch.no_grad():
+                self.gates.weight.copy_(torch.cat([w_ih, w_hh], 1)[order])
+                self.gates.bias.copy_(bias[order])
+
+        def forward(self, x, h0, c0):
+            x = x.expand(n, x.shape[1])  # layer 0: the same new frame for all n runs
+            s, g = self.gates(torch.cat([x, h0], 1)).split([3 * hid, hid], 1)
+            i, f, o = s.sigmoid().split(hid, 1)
+            c = f * c0 + i * g.tanh()
+            return o * c.tanh(), c
+
+    class Step(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.encoder, self.temporal = encoder, temporal
+            setattr(self, CELLS, nn.ModuleList([Cell(k) for k in range(layers)]))
+            self.register_buffer("zero", torch.zeros(layers, 1, hid))
+
+        def forward(self, frame, state_h, state_c, odometry=None):
+            x = self.encoder(frame)  # (1, F)
+            if temporal.odometry:
+                x = torch.cat([x, odometry], 1)
+            h0, c0 = torch.cat([self.zero, state_h], 1), torch.cat([self.zero, state_c], 1)
+            hs, cs = [], []
+            for k, cell in enumerate(getattr(self, CELLS)):
+                x, c = cell(x, h0[k], c0[k])
+                hs.append(x)
+                cs.append(c)
+            y = temporal.head(x[n - 1:])  # the run that started n-1 frames ago is done
+            if temporal.prior != "none":  # as TemporalHead.forward (last frame's odometry)
+                y = y + temporal.kinematic_prior(odometry[:, None]) * temporal.prior_scale
+            return y, torch.stack(hs)[:, :n - 1], torch.stack(cs)[:, :n - 1]
+
+    return Step().eval()
 
 
 def _torch_export(module, args: tuple, path: Path, input_names: list[str],
-                  output_name: str) -> None:
+                  output_name: str | list[str], dynamic_batch: bool = True) -> None:
     import torch
 
-    dynamic = {name: {0: "batch"} for name in input_names + [output_name]}
+    outputs = [output_name] if isinstance(output_name, str) else list(output_name)
+    dynamic = {name: {0: "batch"} for name in input_names + outputs} if dynamic_batch else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # TorchScript-exporter deprecation and tracer notes
         # dynamo=False: the TorchScript exporter turns nn.LSTM into one ONNX LSTM op per
         # layer, which ORT runs as a fused kernel and the quantizer understands.
         torch.onnx.export(module, args, str(path), dynamo=False, opset_version=OPSET,
-                          input_names=input_names, output_names=[output_name],
+                          input_names=input_names, output_names=outputs,
                           dynamic_axes=dynamic, do_constant_folding=True)
     import onnx
 
@@ -245,6 +320,32 @@ def _chain(enc, tmp, feeds: dict[str, np.ndarray], n: int) -> np.ndarray:
     return _run(tmp, tfeeds)
 
 
+STEP_INPUTS = ["frame", "state_h", "state_c"]
+STEP_OUTPUTS = ["trajectory", "state_h_out", "state_c_out"]
+
+
+def _step_windows(sess, feeds: dict[str, np.ndarray], n: int, shape: tuple,
+                  calibration: bool = False):
+    """Each window through the step model from a zero state, frame by frame: the final
+    trajectories (B, 2H); or, with `calibration`, the feeds of each window's last step
+    (its frame and the state the first n-1 frames left), for calibrating the INT8 step."""
+    frames, odo = feeds["frames"], feeds.get("odometry")
+    out, last = [], []
+    for b in range(len(frames)):
+        h = c = np.zeros(shape, np.float32)
+        for t in range(n):
+            f = {"frame": frames[b, t:t + 1], "state_h": h, "state_c": c}
+            if odo is not None:
+                f["odometry"] = odo[b, t:t + 1]
+            if calibration and t == n - 1:
+                last.append(f)
+                break
+            y, h, c = sess.run(None, f)
+        else:
+            out.append(y)
+    return last if calibration else np.concatenate(out)
+
+
 def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -310,8 +411,9 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
     if len(test_w) < 1:
         raise EdgetrajError(f"{paths[0]}: no test-split windows for the accuracy check")
 
-    window_t, encoder_t, temporal_t = _wrappers(net, cfg)
+    window_t, encoder_t, temporal_t, step_t = _wrappers(net, cfg)
     feat_size = encoder_t.out_features
+    state_shape = (net.temporal.lstm.num_layers, n - 1, net.temporal.lstm.hidden_size)
     cfg_dict = cfg.to_dict()
     warn: list[str] = []
     files: dict[str, dict] = {}
@@ -358,6 +460,12 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
             tnames = ["features"] + (["odometry"] if odo else [])
             _torch_export(temporal_t, targs, work / "temporal.fp32.onnx", tnames, "trajectory")
             finish("temporal.fp32.onnx", "temporal", "fp32")
+            zeros = torch.zeros(state_shape)
+            sargs = (args[0][0, :1], zeros, zeros) + ((args[1][0, :1],) if odo else ())
+            _torch_export(step_t, sargs, work / "step.fp32.onnx",
+                          STEP_INPUTS + (["odometry"] if odo else []), STEP_OUTPUTS,
+                          dynamic_batch=False)
+            finish("step.fp32.onnx", "step", "fp32")
 
         fp32 = make_session(work / "model.fp32.onnx", threads)
         parity: dict = {}
@@ -380,6 +488,9 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
             chain = _chain(enc, tmp, test_feeds, n)
             parity["streaming_vs_window_fp32_max_abs_m"] = float(
                 np.max(np.abs(chain - pred["fp32"])))
+            step32 = make_session(work / "step.fp32.onnx", threads)
+            parity["step_vs_window_fp32_max_abs_m"] = float(np.max(np.abs(
+                _step_windows(step32, test_feeds, n, state_shape) - pred["fp32"])))
         for k, v in parity.items():
             if v > PARITY_TOLERANCE_M:
                 warn.append(f"parity {k} = {v:.3g} m exceeds {PARITY_TOLERANCE_M:g} m")
@@ -430,6 +541,11 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
                                             work / "temporal.int8.onnx", tfeeds, work / "q",
                                             **qargs)
                 finish("temporal.int8.onnx", "temporal", "int8", m)
+                say("quantizing the streaming step model")
+                sfeeds = _step_windows(step32, cal, n, state_shape, calibration=True)
+                m = quantize.quantize_model(work / "step.fp32.onnx", work / "step.int8.onnx",
+                                            sfeeds, work / "q", **qargs)
+                finish("step.int8.onnx", "step", "int8", m)
 
             # accuracy gate on the test split
             say(f"accuracy check on {len(test_w)} test windows")
@@ -439,6 +555,8 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
                 pred["int8_streaming"] = _chain(make_session(work / "encoder.int8.onnx", threads),
                                                 make_session(work / "temporal.int8.onnx", threads),
                                                 test_feeds, n)
+                pred["int8_step"] = _step_windows(make_session(work / "step.int8.onnx", threads),
+                                                  test_feeds, n, state_shape)
             diff = np.abs(pred["int8"] - pred["fp32"])
             report["parity"]["int8_vs_fp32_max_abs_m"] = float(diff.max())
             report["parity"]["int8_vs_fp32_mean_abs_m"] = float(diff.mean())
@@ -500,7 +618,7 @@ def format_report(r: dict) -> str:
     p = r.get("parity", {})
     lines.append("parity (max abs, m): " + ", ".join(f"{k} {v:.2e}" for k, v in p.items()))
     acc = r.get("accuracy", {})
-    for k in ("fp32", "int8", "int8_streaming"):
+    for k in ("fp32", "int8", "int8_streaming", "int8_step"):
         if k in acc and acc[k]["windows"]:
             lines.append(f"  {k:15s} ADE {acc[k]['ade_m']:.4f} m  FDE {acc[k]['fde_m']:.4f} m "
                          f"({acc[k]['windows']} test windows)")

@@ -21,13 +21,14 @@ INT_KEYS = ("image_width", "image_height", "n_past", "horizon", "feature_size")
 FLOAT_KEYS = ("dt",)
 BOOL_KEYS = ("odometry",)
 JSON_KEYS = ("normalisation", "offsets_s", "config")
-KINDS = ("window", "encoder", "temporal")
+KINDS = ("window", "encoder", "temporal", "step")
 PRECISIONS = ("fp32", "int8")
 UNITS = "metres; ego frame at the last past frame: x forward, y left"
 LAYOUTS = {
     "window": "NTHWC uint8 RGB",
     "encoder": "NHWC uint8 RGB",
     "temporal": "NTF float32 features",
+    "step": "NHWC uint8 RGB frame (batch 1) + float32 LSTM state (layers, n-1, hidden)",
 }
 
 
@@ -56,7 +57,7 @@ def build_metadata(config: dict, kind: str, precision: str, feature_size: int,
         "odometry": "true" if config["model"].get("odometry") else "false",
         "config": json.dumps(config, sort_keys=True),
     }
-    if kind in ("encoder", "temporal"):
+    if kind in ("encoder", "temporal", "step"):
         props["feature_size"] = str(int(feature_size))
     return {PREFIX + k: v for k, v in props.items()}
 

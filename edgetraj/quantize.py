@@ -99,17 +99,21 @@ def choose_types(cpu: dict) -> dict:
 
 
 class ArrayReader:
-    """A CalibrationDataReader over in-memory arrays: one dict of inputs per batch."""
+    """A CalibrationDataReader over in-memory arrays: one dict of inputs per batch, or,
+    given a list of feed dicts (the step model: one frame and its state each), those."""
 
-    def __init__(self, inputs: dict[str, np.ndarray], batch: int = 8):
+    def __init__(self, inputs: dict[str, np.ndarray] | list[dict], batch: int = 8):
         self.inputs = inputs
         self.batch = batch
-        self.n = len(next(iter(inputs.values())))
+        self.n = len(inputs) if isinstance(inputs, list) else len(next(iter(inputs.values())))
         self.pos = 0
 
     def get_next(self):
         if self.pos >= self.n:
             return None
+        if isinstance(self.inputs, list):
+            self.pos += 1
+            return self.inputs[self.pos - 1]
         sl = slice(self.pos, self.pos + self.batch)
         self.pos += self.batch
         return {k: np.ascontiguousarray(v[sl]) for k, v in self.inputs.items()}
@@ -143,13 +147,17 @@ def quantize_model(fp32_path: Path, out_path: Path, inputs: dict[str, np.ndarray
     work.mkdir(parents=True, exist_ok=True)
     pre = work / f"{fp32_path.stem}.pre.onnx"
     quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=False)
-    exclude = output_layers(onnx.load(str(pre)))
-    dynamic_nodes: list[str] = []
-    if fc == "dynamic":
-        m = onnx.load(str(pre))
-        dynamic_nodes = gemm_to_matmul(m, exclude)
-        onnx.save(m, str(pre))
-        exclude += dynamic_nodes
+    m = onnx.load(str(pre))
+    exclude = output_layers(m)
+    # the step model's LSTM cells follow the LSTM choice, never static (their inputs include
+    # the recurrent state: a calibrated 8-bit range would compound over the n steps)
+    cells = recurrent_gemms(m)
+    gemms = [n.name for n in m.graph.node if n.op_type == "Gemm"]
+    convert = [g for g in gemms if g not in exclude and g not in cells and fc == "dynamic"]
+    convert += cells if lstm == "dynamic" else []
+    dynamic_nodes = gemm_to_matmul(m, [g for g in gemms if g not in convert])
+    onnx.save(m, str(pre))
+    exclude += dynamic_nodes + cells
     qdq = work / f"{fp32_path.stem}.qdq.onnx"
     cache = None
     with contextlib.redirect_stdout(io.StringIO()):  # ORT's calibrators print progress
@@ -214,6 +222,12 @@ def gemm_to_matmul(model, skip: list[str]) -> list[str]:
     for t in [t for t in g.initializer if t.name not in used]:
         g.initializer.remove(t)
     return names
+
+
+def recurrent_gemms(model) -> list[str]:
+    """The Gemm nodes of the step model's LSTM cells (export.CELLS in their names)."""
+    return [n.name for n in model.graph.node
+            if n.op_type == "Gemm" and "/lstm_cells." in n.name]
 
 
 def output_layers(model) -> list[str]:

@@ -12,7 +12,7 @@ import pytest
 
 from edgetraj.errors import EdgetrajError
 
-MODELS = ("model", "encoder", "temporal")
+MODELS = ("model", "encoder", "temporal", "step")
 
 
 def _session(path):
@@ -65,7 +65,15 @@ def test_all_files_and_report(exported_dir):
     assert p["torch_vs_fp32_batch1_max_abs_m"] < 1e-4
     assert p["torch_vs_fp32_batch3_max_abs_m"] < 1e-4
     assert p["streaming_vs_window_fp32_max_abs_m"] < 1e-5
+    assert p["step_vs_window_fp32_max_abs_m"] < 1e-5
     assert 0 < p["int8_vs_fp32_max_abs_m"] < 0.5
+    # the step model: one session, no ONNX LSTM (its cells are Gemms, dynamic int8 like the
+    # LSTM), every conv int8; its INT8 accuracy is checked like the others
+    og = r["optimized_graph"]["step.int8.onnx"]
+    assert og["all_convs_int8"] and og["generic_int8_ops"] == []
+    assert "LSTM" not in r["files"]["step.fp32.onnx"]["nodes"]
+    assert og["nodes"]["com.microsoft.DynamicQuantizeMatMul"] == 2 + 2 + 2  # enc, cells, head
+    assert r["accuracy"]["int8_step"]["windows"] == r["accuracy"]["windows"]
 
 
 def test_fp32_matches_torch_at_batch_1_and_3(exported_dir, trained_run):
@@ -107,12 +115,39 @@ def test_streaming_chain_equals_window_fp32(exported_dir, trained_run):
         np.testing.assert_allclose(chain, window, atol=1e-5)
 
 
+def test_step_model_equals_window_fp32_on_a_stream(exported_dir, trained_run):
+    """The step model pushed frame by frame along the recording, state fed back: from the
+    n-th frame on, each output is the window model's on the last n frames."""
+    _, cfg, ds, _ = _test_windows(trained_run)
+    n = cfg.data.n_past
+    win = _session(exported_dir / "model.fp32.onnx")
+    step = _session(exported_dir / "step.fp32.onnx")
+    assert [i.name for i in step.get_inputs()] == ["frame", "state_h", "state_c"]
+    shape = step.get_inputs()[1].shape
+    assert shape == [cfg.model.lstm_layers, n - 1, cfg.model.lstm_hidden]
+    h = c = np.full(shape, 7.0, np.float32)  # whatever the state before the stream: unused
+    frames = ds.frames[:n + 6]
+    for t in range(len(frames)):
+        y, h, c = step.run(None, {"frame": frames[t:t + 1], "state_h": h, "state_c": c})
+        if t >= n - 1:
+            ref = win.run(None, {"frames": frames[None, t - n + 1:t + 1]})[0]
+            np.testing.assert_allclose(y, ref, atol=1e-5)
+    # the INT8 step stays close to the INT8 window on the same stream
+    q_win, q_step = _session(exported_dir / "model.int8.onnx"), _session(exported_dir /
+                                                                        "step.int8.onnx")
+    h = c = np.zeros(shape, np.float32)
+    for t in range(len(frames)):
+        y, h, c = q_step.run(None, {"frame": frames[t:t + 1], "state_h": h, "state_c": c})
+    ref = q_win.run(None, {"frames": frames[None, -n:]})[0]
+    assert np.abs(y - ref).max() < 0.05
+
+
 def test_metadata(exported_dir, trained_run):
     from edgetraj.onnx_metadata import read_metadata
     from edgetraj.train import load_run
 
     _, cfg, _ = load_run(trained_run)
-    for m, kind in zip(MODELS, ("window", "encoder", "temporal"), strict=True):
+    for m, kind in zip(MODELS, ("window", "encoder", "temporal", "step"), strict=True):
         for p in ("fp32", "int8"):
             meta = read_metadata(exported_dir / f"{m}.{p}.onnx")
             assert meta["edgetraj.kind"] == kind and meta["edgetraj.precision"] == p
@@ -184,7 +219,7 @@ def test_interrupted_export_leaves_previous_artefacts(trained_run, tmp_path, mon
     export_run(trained_run, out, int8=False, streaming=True)
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     assert set(before) == {"model.fp32.onnx", "encoder.fp32.onnx", "temporal.fp32.onnx",
-                           "export.json"}
+                           "step.fp32.onnx", "export.json"}
 
     def boom(*a, **k):
         raise KeyboardInterrupt  # the user hits ctrl-C while the INT8 model is built
@@ -245,6 +280,9 @@ def test_odometry_models_take_a_second_input(synthetic_recording, tmp_path):
     assert r["status"] == "ok", r["failure"]
     assert r["parity"]["torch_vs_fp32_batch3_max_abs_m"] < 1e-4
     assert r["parity"]["streaming_vs_window_fp32_max_abs_m"] < 1e-5
+    assert r["parity"]["step_vs_window_fp32_max_abs_m"] < 1e-5
+    assert [i.name for i in _session(out / "step.int8.onnx").get_inputs()][3] == "odometry"
+    assert "com.microsoft.DynamicQuantizeMatMul" not in r["files"]["step.int8.onnx"]["nodes"]
     assert r["quantization"]["lstm"]["precision"] == "fp32"
     assert r["files"]["temporal.int8.onnx"]["nodes"]["LSTM"] == 2
     assert r["optimized_graph"]["encoder.int8.onnx"]["nodes"]["com.microsoft.QGemm"] == 2
@@ -275,6 +313,7 @@ def test_kinematic_prior_models_export_with_parity(synthetic_recording, tmp_path
     assert r["status"] == "ok", r["failure"]
     assert r["parity"]["torch_vs_fp32_batch3_max_abs_m"] < 1e-4
     assert r["parity"]["streaming_vs_window_fp32_max_abs_m"] < 1e-5
+    assert r["parity"]["step_vs_window_fp32_max_abs_m"] < 1e-5
     assert r["files"]["model.fp32.onnx"]["nodes"]["Sin"] == 1
 
 

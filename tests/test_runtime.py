@@ -285,16 +285,50 @@ def test_exported_models_match_torch_on_raw_frames(exported_dir, trained_run, sy
         ref = model(torch.from_numpy(ds.frames[rows]), None).numpy().reshape(len(rows), -1, 2)
     win = Predictor(exported_dir / "model.fp32.onnx")
     pair = Predictor((exported_dir / "encoder.fp32.onnx", exported_dir / "temporal.fp32.onnx"))
+    step = Predictor(exported_dir / "step.fp32.onnx")
     assert win.n_past == cfg.data.n_past and win.horizon == cfg.data.horizon
+    assert step.kind == "step" and step.n_past == cfg.data.n_past
     for k, r in enumerate(rows):
         frames = _window_frames(synthetic_recording, r)
         np.testing.assert_allclose(win.predict_window(frames), ref[k], atol=1e-3)
         np.testing.assert_allclose(pair.predict_window(frames), ref[k], atol=1e-3)
+        np.testing.assert_allclose(step.predict_window(frames), ref[k], atol=1e-3)
     # INT8: same shape, close to FP32 (metres), and streaming == window on the int8 files too
     q = Predictor(exported_dir / "model.int8.onnx")
     assert q.precision == "int8"
     frames = _window_frames(synthetic_recording, rows[1])
     assert np.max(np.abs(q.predict_window(frames) - ref[1])) < 0.5 + 0.1 * np.abs(ref[1]).max()
+
+
+def test_step_model_push_equals_window_push(exported_dir, synthetic_recording):
+    """Streaming with the step model (one session run per frame, state carried) gives the
+    window model's trajectories push for push; predict_window leaves the stream alone and
+    reset() starts a new one."""
+    import cv2
+
+    from edgetraj.recording import load_recording
+    from edgetraj.runtime.predictor import Predictor
+
+    rec = load_recording(synthetic_recording)
+    frames = [cv2.imread(str(rec.image_path(i))) for i in range(8)]
+    win = Predictor(exported_dir / "model.fp32.onnx")
+    step = Predictor(exported_dir / "step.fp32.onnx")
+    a = [win.push(f, float(rec.t[i])) for i, f in enumerate(frames)]
+    b = []
+    for i, f in enumerate(frames):
+        b.append(step.push(f, float(rec.t[i])))
+        if i == 4:  # a stateless call in the middle of the stream changes nothing
+            step.predict_window(frames[:3])
+    assert [x is None for x in a] == [x is None for x in b] == [True, True] + [False] * 6
+    for x, y in zip(a[2:], b[2:], strict=True):
+        np.testing.assert_allclose(y, x, atol=1e-4)
+    step.reset()
+    assert step.push(frames[5]) is None and step.push(frames[6]) is None
+    np.testing.assert_allclose(step.push(frames[7]), a[7], atol=1e-4)
+    q = Predictor(exported_dir / "step.int8.onnx")
+    assert q.push(frames[0], 1.0) is None
+    with pytest.raises(EdgetrajError, match="not after the previous"):
+        q.push(frames[1], 1.0)
 
 
 TORCH_BLOCKER = """
@@ -341,6 +375,7 @@ def test_predictor_and_predict_work_where_torch_cannot_be_imported(
         frames = [cv2.imread(str(rec.image_path(i))) for i in range(6)]
         res = {{}}
         for name, model in (("window", {str(exported_dir / "model.int8.onnx")!r}),
+                            ("step", {str(exported_dir / "step.int8.onnx")!r}),
                             ("pair", ({str(exported_dir / "encoder.int8.onnx")!r},
                                       {str(exported_dir / "temporal.int8.onnx")!r}))):
             p = Predictor(model)
@@ -359,7 +394,7 @@ def test_predictor_and_predict_work_where_torch_cannot_be_imported(
     r = run_without_torch(code, tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(r.stdout.strip().splitlines()[-1])
-    assert len(res["window"]) == len(res["pair"]) == 6 - 2  # n_past = 3
+    assert len(res["window"]) == len(res["pair"]) == len(res["step"]) == 6 - 2  # n_past = 3
     assert np.all(np.isfinite(res["window"]))
     assert (out / "predictions.json").is_file() and (out / "predictions.csv").is_file()
 

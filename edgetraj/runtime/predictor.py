@@ -1,6 +1,7 @@
 """The deployed predictor: raw BEV camera frames in, the ego's future positions out (metres).
 
     p = Predictor("export/model.int8.onnx")                   # the window model, or
+    p = Predictor("export/step.int8.onnx")                    # the streaming step model, or
     p = Predictor(("export/encoder.int8.onnx", "export/temporal.int8.onnx"))  # streaming pair
     traj = p.predict_window([bgr_0, ..., bgr_n-1])             # (H, 2): x forward, y left
     for bgr, t in camera:                                      # the car's loop
@@ -11,7 +12,10 @@ n_past, horizon, offsets, odometry), so a model and its preprocessing cannot dri
 Frames are preprocessed by `edgetraj.frames.preprocess_frame`, the same function training
 used. With the streaming pair each frame goes through the encoder once and its feature is
 cached; the temporal head runs on the last n features (the window model instead reruns the
-whole window on every push).
+whole window on every push). The step model does a push in one session run: the new frame
+and the LSTM state of the n-1 unfinished windows in, the trajectory and the next state out
+(see edgetraj/export.py, `_step_module`); it is the fastest way to stream, and its outputs
+equal the window model's (FP32 parity is checked at export).
 
 Mistakes fail loudly: a frame of the wrong size or channel count, a timestamp not after the
 previous one, a model without edgetraj metadata, an encoder and a head that do not belong
@@ -39,24 +43,28 @@ _SHARED = ("n_past", "horizon", "dt", "image_width", "image_height", "odometry",
            "feature_size", "precision")
 
 
-def _check_kind(meta: dict, path: Path, want: str) -> None:
+def _check_kind(meta: dict, path: Path, want: str | tuple) -> str:
     kind = meta.get(P + "kind")
-    if kind != want:
-        raise EdgetrajError(f"{path}: edgetraj.kind is {kind!r}, expected {want!r}"
+    wants = (want,) if isinstance(want, str) else want
+    if kind not in wants:
+        raise EdgetrajError(f"{path}: edgetraj.kind is {kind!r}, expected "
+                            f"{' or '.join(map(repr, wants))}"
                             + (" (pass the encoder and temporal files as a pair)"
-                               if kind in ("encoder", "temporal") and want == "window" else ""))
+                               if kind in ("encoder", "temporal") and "window" in wants else ""))
     for key in ("n_past", "horizon", "dt", "image_width", "image_height", "offsets_s"):
         if P + key not in meta:
             raise EdgetrajError(f"{path}: metadata lacks {P}{key} (re-export the model)")
+    return kind
 
 
 class Predictor:
-    """Loads an exported window model, or an (encoder, temporal) pair, and predicts.
+    """Loads an exported window model, a step model, or an (encoder, temporal) pair, and
+    predicts.
 
     `source_size` is the camera's (width, height): frames of any other size are refused
     (None accepts any 4:3 frame, resized like training's frame cache does).
     `threads` / `spinning` go to `edgetraj.runtime.session.make_session`; spinning defaults
-    to on for one session and off for the pair (two sessions back to back).
+    to on for one session (window or step) and off for the pair (two sessions back to back).
     """
 
     def __init__(self, model, threads: int = 2, spinning: bool | None = None,
@@ -73,8 +81,7 @@ class Predictor:
         self.paths = paths
         metas = [read_metadata(p) for p in paths]
         if len(paths) == 1:
-            _check_kind(metas[0], paths[0], "window")
-            self.kind = "window"
+            self.kind = _check_kind(metas[0], paths[0], ("window", "step"))
         else:
             _check_kind(metas[0], paths[0], "encoder")
             _check_kind(metas[1], paths[1], "temporal")
@@ -102,27 +109,49 @@ class Predictor:
             raise EdgetrajError(f"{paths[-1]}: {P}offsets_s has {len(self.offsets_s)} entries, "
                                 f"horizon is {self.horizon}")
         if spinning is None:
-            spinning = self.kind == "window"
+            spinning = len(paths) == 1
         self.sessions = [make_session(p, threads=threads, spinning=spinning) for p in paths]
         self._check_io()
+        if self.kind == "step":
+            shape = self.sessions[0].get_inputs()[1].shape
+            if not all(isinstance(k, int) and k > 0 for k in shape) or shape[1] != self.n_past - 1:
+                raise EdgetrajError(f"{paths[0]}: state input shape {shape} is not "
+                                    f"(layers, n_past - 1 = {self.n_past - 1}, hidden)")
+            self._state_shape = tuple(shape)
         self.reset()
 
     # -- model I/O ---------------------------------------------------------------------------
 
     def _check_io(self) -> None:
         """The graphs' inputs must be what the metadata says (names of the contract)."""
-        want = [("frames",)] if self.kind == "window" else [("frame",), ("features",)]
+        want = {"window": [("frames",)], "step": [("frame", "state_h", "state_c")],
+                "streaming": [("frame",), ("features",)]}[self.kind]
         for sess, names, path in zip(self.sessions, want, self.paths, strict=True):
             got = {i.name for i in sess.get_inputs()}
             expect = set(names) | ({"odometry"} if self.uses_odometry and
-                                   "frame" not in names else set())
+                                   names != ("frame",) else set())
             if got != expect:
                 raise EdgetrajError(f"{path}: graph inputs {sorted(got)} do not match the "
                                     f"metadata (expected {sorted(expect)})")
-        out = self.sessions[-1].get_outputs()[0]
-        if out.name != "trajectory":
-            raise EdgetrajError(f"{self.paths[-1]}: first output is {out.name!r}, "
+        outs = [o.name for o in self.sessions[-1].get_outputs()]
+        if outs[0] != "trajectory":
+            raise EdgetrajError(f"{self.paths[-1]}: first output is {outs[0]!r}, "
                                 "expected 'trajectory'")
+        if self.kind == "step" and outs[1:3] != ["state_h_out", "state_c_out"]:
+            raise EdgetrajError(f"{self.paths[0]}: outputs {outs} lack the next state "
+                                "(state_h_out, state_c_out)")
+
+    def _step(self, image: np.ndarray, odometry, state: tuple) -> tuple:
+        """One step-model run: (trajectory (1, 2H), (state_h, state_c))."""
+        feeds = {"frame": image[None], "state_h": state[0], "state_c": state[1]}
+        if self.uses_odometry:
+            feeds["odometry"] = odometry
+        y, h, c = self.sessions[0].run(None, feeds)
+        return y, (h, c)
+
+    def _zero_state(self) -> tuple:
+        z = np.zeros(self._state_shape, np.float32)
+        return z, z
 
     def _run_trajectory(self, sess, name: str, x: np.ndarray, odometry) -> np.ndarray:
         feeds = {name: x}
@@ -192,6 +221,11 @@ class Predictor:
         odo = None if odo is None else odo[None]
         if self.kind == "window":
             return self._run_trajectory(self.sessions[0], "frames", images[None], odo)[0]
+        if self.kind == "step":  # n steps from a zero state: the stream's state is untouched
+            state = self._zero_state()
+            for k in range(self.n_past):
+                y, state = self._step(images[k], None if odo is None else odo[:, k], state)
+            return np.asarray(y, np.float32).reshape(self.horizon, 2)
         feats = self._encode(images)  # the encoder's batch axis takes the n frames at once
         return self._run_trajectory(self.sessions[1], "features", feats[None], odo)[0]
 
@@ -202,6 +236,8 @@ class Predictor:
         self._last_t: float | None = None
         self._timed: bool | None = None
         self._pushed = 0
+        if self.kind == "step":  # any start state works: runs begun before the stream are
+            self._state = self._zero_state()  # never output (None until n frames are in)
 
     def push(self, frame_bgr: np.ndarray, timestamp: float | None = None,
              odometry=None, source: str | None = None) -> np.ndarray | None:
@@ -229,6 +265,11 @@ class Predictor:
         if timestamp is not None:
             self._last_t = float(timestamp)
         self._pushed += 1
+        if self.kind == "step":
+            y, self._state = self._step(image, odo, self._state)
+            if self._pushed < self.n_past:
+                return None
+            return np.asarray(y, np.float32).reshape(self.horizon, 2)
         if self.kind == "window":
             self._cache.append(image)
         else:
