@@ -314,15 +314,62 @@ def _window_feeds(path, sess, batch: int, pool: InputPool):
 
 
 def window_runner(path, threads: int, batch: int, pool: InputPool, spinning: bool) -> Runner:
-    """An ONNX window model: uint8 frames (B, n, H, W, 3) [+ float side inputs]."""
+    """An ONNX window model: uint8 frames (B, n, H, W, 3) [+ float side inputs]; a step
+    model (kind "step" in its metadata) goes to `step_runner`."""
     from edgetraj.runtime.session import describe_options, make_session
 
     sess = make_session(path, threads=threads, spinning=spinning)
+    if _metadata(sess).get("edgetraj.kind") == "step":
+        return step_runner(path, sess, threads, batch, pool, spinning)
     meta, shape, feeds = _window_feeds(path, sess, batch, pool)
     run = sess.run
     return Runner(Path(path).name, "onnxruntime", lambda i: run(None, feeds[i]), {
         "path": str(path), "input_shape": list(shape), "precision": meta.get("edgetraj.precision"),
         "model_kind": meta.get("edgetraj.kind", "window"),
+        "session": describe_options(threads, spinning)})
+
+
+def step_runner(path, sess, threads: int, batch: int, pool: InputPool,
+                spinning: bool) -> Runner:
+    """The streaming step model: one new frame + the LSTM state in, trajectory + next state
+    out, the state fed back run to run as the Predictor does: one push, one session run."""
+    from edgetraj.runtime.session import describe_options
+
+    meta = _metadata(sess)
+    img = _image_input(path, sess, 4, "a step model with one image input (uint8 (1, H, W, 3))")
+    fshape = _resolve(path, img, [batch] + _meta_dims(meta, "edgetraj.image_height",
+                                                      "edgetraj.image_width") + [3],
+                      ["batch", "edgetraj.image_height", "edgetraj.image_width"])
+    frames = pool.frames(fshape)
+    names = [i.name for i in sess.get_inputs()]
+    outs = [o.name for o in sess.get_outputs()]
+    if names[1:3] != ["state_h", "state_c"] or outs[1:3] != ["state_h_out", "state_c_out"]:
+        raise EdgetrajError(f"{path}: a step model needs inputs frame, state_h, state_c and "
+                            f"outputs trajectory, state_h_out, state_c_out (has {names} -> "
+                            f"{outs})")
+    shapes = {}
+    for inp in sess.get_inputs()[1:]:
+        if not all(isinstance(d, int) and d > 0 for d in inp.shape) or \
+                _ort_type(inp.type) is not np.float32:
+            raise EdgetrajError(f"{path}: input '{inp.name}' must be float32 of a fixed shape "
+                                f"(is {inp.type} {inp.shape})")
+        shapes[inp.name] = tuple(inp.shape)
+    side = {k: pool.floats(v, i) for i, (k, v) in enumerate(shapes.items())
+            if not k.startswith("state_")}
+    state = {k: np.zeros(v, np.float32) for k, v in shapes.items() if k.startswith("state_")}
+    feeds = [{img.name: frames[i], **{k: v[i] for k, v in side.items()}}
+             for i in range(pool.size)]
+    run = sess.run
+
+    def step(i: int):
+        f = feeds[i]
+        f["state_h"], f["state_c"] = state["state_h"], state["state_c"]
+        y, state["state_h"], state["state_c"] = run(None, f)
+        return y
+
+    return Runner(f"step {Path(path).name}", "step", step, {
+        "path": str(path), "frame_shape": list(fshape), "state_shape": list(shapes["state_h"]),
+        "precision": meta.get("edgetraj.precision"), "model_kind": "step",
         "session": describe_options(threads, spinning)})
 
 

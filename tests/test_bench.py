@@ -39,7 +39,7 @@ FAST = {"warmup": 2, "runs": 6}
 def models(exported_dir) -> dict[str, Path]:
     """The export stage's real files: window, encoder and temporal models, FP32 and INT8."""
     d = Path(exported_dir)
-    return {f"{k}.{p}": d / f"{k}.{p}.onnx" for k in ("model", "encoder", "temporal")
+    return {f"{k}.{p}": d / f"{k}.{p}.onnx" for k in ("model", "encoder", "temporal", "step")
             for p in ("fp32", "int8")}
 
 
@@ -145,6 +145,29 @@ def test_run_bench_interleaves_models_in_given_order(models):
     assert r["reference"] == "model.fp32.onnx"
     assert r["models"][0]["ratio_p50"] == 1.0 and r["models"][0]["ratio_per_round_median"] == 1.0
     assert [m["precision"] for m in r["models"]] == ["fp32", "int8", "fp32"]
+
+
+def test_step_model_is_timed_as_one_push_with_its_state_fed_back(models):
+    """A step model given like a window model is timed as the Predictor runs it: one frame
+    per run, the state it returns fed into the next run (so after n runs the state is a real
+    one, not zeros)."""
+    r = run_bench([models["model.int8"], models["step.int8"]], **FAST)
+    s = r["models"][1]
+    assert s["kind"] == "step" and s["name"] == "step step.int8.onnx"
+    assert s["frame_shape"] == [1, 48, 64, 3] and s["state_shape"] == [2, 2, 32]
+    assert s["runs"] == FAST["runs"] and s["precision"] == "int8"
+    with pytest.raises(EdgetrajError, match="batch fixed at 1"):
+        run_bench([models["step.int8"]], batch=2, **FAST)
+    # the runner really feeds the state back: the trajectory changes with the frames' past
+    from edgetraj.bench import step_runner
+    from edgetraj.runtime.session import make_session
+
+    pool = InputPool(1)
+    runner = step_runner(models["step.fp32"], make_session(models["step.fp32"], 1), 1, 1, pool,
+                         False)
+    first = [runner.step(0) for _ in range(4)]
+    assert not np.allclose(first[0], first[3])  # same frame, different states
+    np.testing.assert_allclose(first[2], first[3], atol=1e-6)  # n_past = 3: the state is full
 
 
 # --------------------------------------------------------------------------- JSON keys
