@@ -69,6 +69,9 @@ class TrainConfig:
     epochs: int = 20      # paper: 10-40
     optimizer: str = "adam"  # adam | nadam
     lr: float = 1e-3
+    # "cosine": the learning rate falls from lr to lr/100 over the epochs (set per epoch, so
+    # a resumed run follows the same curve); "constant": lr throughout.
+    lr_schedule: str = "constant"
     weight_decay: float = 1e-4
     patience: int = 6     # early stopping on validation loss
     seed: int = 0
@@ -186,6 +189,7 @@ def validate(cfg: Config) -> None:
         (0 <= m.lstm_dropout < 1 and 0 <= m.fc_dropout < 1, "dropouts must be in [0, 1)"),
         (m.prior in ("none", "ctrv"), "model.prior must be none or ctrv"),
         (m.prior == "none" or m.odometry, "model.prior = ctrv needs model.odometry = true"),
+        (t.lr_schedule in ("constant", "cosine"), "train.lr_schedule must be constant or cosine"),
         (t.optimizer in ("adam", "nadam"), "train.optimizer must be adam or nadam"),
         (t.batch_size >= 1 and t.epochs >= 1, "train.batch_size and train.epochs must be >= 1"),
         (t.window_group >= 1, "train.window_group must be >= 1"),

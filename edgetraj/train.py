@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import time
 from pathlib import Path
 
@@ -109,6 +110,15 @@ def make_optimizer(model, cfg: Config):
     return cls(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
 
 
+def epoch_lr(cfg: Config, epoch: int) -> float:
+    """Learning rate of `epoch` (1-based)."""
+    t = cfg.train
+    if t.lr_schedule == "constant" or t.epochs == 1:
+        return t.lr
+    lo = t.lr / 100
+    return lo + 0.5 * (t.lr - lo) * (1 + math.cos(math.pi * (epoch - 1) / (t.epochs - 1)))
+
+
 def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
           progress: bool = True, log=print) -> dict:
     """Train a model on the recordings' train split; returns the run summary (run.json)."""
@@ -169,6 +179,9 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
         epochs = bar
     for epoch in epochs:
         t0 = time.perf_counter()
+        lr = epoch_lr(cfg, epoch)
+        for group in opt.param_groups:
+            group["lr"] = lr
         model.train()
         total, count = 0.0, 0
         for idx in _epoch_batches(tr, cfg, rng):
@@ -189,7 +202,7 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
         val_loss = float(np.mean(((val_pred - va.target) / std) ** 2))
         val_ade = float(np.mean(np.linalg.norm(val_pred - va.target, axis=-1)))
         row = {"epoch": epoch, "train_loss": f"{train_loss:.6f}", "val_loss": f"{val_loss:.6f}",
-               "val_ade_m": f"{val_ade:.4f}", "lr": cfg.train.lr,
+               "val_ade_m": f"{val_ade:.4f}", "lr": f"{lr:.3g}",
                "seconds": f"{time.perf_counter() - t0:.2f}"}
         rows.append(row)
         if val_loss < best_val - 1e-6:

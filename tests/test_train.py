@@ -245,3 +245,15 @@ def test_prior_needs_odometry():
         tiny_config("model.prior=ctrv")
     with pytest.raises(EdgetrajError, match="none or ctrv"):
         tiny_config("model.odometry=true", "model.prior=cv")
+
+
+def test_cosine_schedule_falls_from_lr_to_a_hundredth():
+    from conftest import tiny_config
+
+    from edgetraj.train import epoch_lr
+
+    cfg = tiny_config("train.lr_schedule=cosine", "train.epochs=5", "train.lr=0.01")
+    lrs = [epoch_lr(cfg, e) for e in range(1, 6)]
+    assert lrs[0] == 0.01 and abs(lrs[-1] - 1e-4) < 1e-12
+    assert all(a > b for a, b in zip(lrs, lrs[1:], strict=False))
+    assert epoch_lr(tiny_config("train.lr=0.01"), 4) == 0.01
