@@ -43,7 +43,15 @@ GOALS = [
     ("INT8 window p50 <= 0.4x ORT FP32 p50", "ort_int8", "ort_fp32", 0.4),
     ("INT8 window p50 <= 0.9x OpenVINO (default precision) on the FP32 model", "ort_int8",
      "openvino_fp32", 0.9),
-    ("streaming INT8 step p50 <= 0.25x INT8 window p50", "stream_int8", "ort_int8", 0.25),
+    ("streaming INT8 step p50 <= 0.25x INT8 window p50", "step_int8", "ort_int8", 0.25),
+]
+# The two goals that compare one pair of models are also measured in their own passes, only
+# the two models interleaved (the main comparison runs six runtimes in turn, and each one
+# evicts the others' weights from the caches, which costs the batch-1 step model most),
+# repeated --repeats times with ORT spinning off and on, for the spread.
+PAIR_GOALS = [
+    ("streaming INT8 step p50 <= 0.25x INT8 window p50", "step", 0.25),
+    ("INT8 window p50 <= 0.9x OpenVINO (default precision) on the FP32 model", "openvino", 0.9),
 ]
 
 
@@ -101,7 +109,8 @@ def _by_role(result: dict) -> dict:
         k, p = m["kind"], m.get("precision")
         role = {("onnxruntime", "fp32"): "ort_fp32", ("onnxruntime", "int8"): "ort_int8",
                 ("openvino", "fp32"): "openvino_fp32", ("streaming", "fp32"): "stream_fp32",
-                ("streaming", "int8"): "stream_int8", ("torch", "fp32"): "torch_fp32"}.get((k, p))
+                ("streaming", "int8"): "stream_int8", ("torch", "fp32"): "torch_fp32",
+                ("step", "fp32"): "step_fp32", ("step", "int8"): "step_int8"}.get((k, p))
         if role:
             roles[role] = m
     return roles
@@ -130,6 +139,74 @@ def goals(result: dict, spin: dict | None, export: dict) -> list[dict]:
     return out
 
 
+def pair_goal_passes(e: Path, rec: Path, threads: int, warmup: int, runs: int,
+                     repeats: int) -> list[dict]:
+    """PAIR_GOALS, each as its two models alone, interleaved, `repeats` times per spinning
+    setting: the ratio of p50s and the median of per-round ratios of every repeat."""
+    from edgetraj.bench import run_bench
+
+    out = []
+    for label, what, limit in PAIR_GOALS:
+        g = {"goal": label, "limit": limit, "settings": {}}
+        for spin in (False, True):
+            reps = []
+            for k in range(repeats):
+                print(f"run_latency: {what} pass, spinning {'on' if spin else 'off'}, "
+                      f"{k + 1}/{repeats}", file=sys.stderr, flush=True)
+                if what == "step":
+                    r = run_bench([e / "model.int8.onnx", e / "step.int8.onnx"], threads=threads,
+                                  warmup=warmup, runs=runs, data=rec, spinning=spin)
+                    win, other = r["models"]
+                    value, per_round = other["p50_ms"] / win["p50_ms"], \
+                        other["ratio_per_round_median"]
+                else:
+                    r = run_bench([e / "model.int8.onnx"], threads=threads, warmup=warmup,
+                                  runs=runs, data=rec, spinning=spin,
+                                  openvino=[e / "model.fp32.onnx"])
+                    if len(r["models"]) < 2:
+                        g["skipped"] = r["skipped"][0]["reason"] if r["skipped"] else "no OpenVINO"
+                        break
+                    win, other = r["models"]
+                    value, per_round = win["p50_ms"] / other["p50_ms"], \
+                        1.0 / other["ratio_per_round_median"]
+                reps.append({"value": round(value, 3), "round_ratio": round(per_round, 3),
+                             "p50_ms": [round(win["p50_ms"], 3), round(other["p50_ms"], 3)],
+                             "p90_ms": [round(win["p90_ms"], 3), round(other["p90_ms"], 3)],
+                             "load_1m": r["environment"]["load_average_1m"]})
+            if reps:
+                v = sorted(x["value"] for x in reps)
+                g["settings"]["on" if spin else "off"] = {
+                    "repeats": reps, "min": v[0], "median": v[len(v) // 2], "max": v[-1],
+                    "met_every_repeat": v[-1] <= limit, "met_median": v[len(v) // 2] <= limit}
+        out.append(g)
+    return out
+
+
+def pair_goal_lines(goals: list[dict]) -> list[str]:
+    lines = ["| goal | ORT spinning | p50 ratio per repeat | min / median / max | per-round "
+             "median ratio per repeat | p50 ms (INT8 window, other) per repeat | load (1 min) "
+             "| limit | met: every repeat / median |",
+             "|---|---|---|---|---|---|---|---:|---|"]
+    for g in goals:
+        if not g["settings"]:
+            lines.append(f"| {g['goal']} | - | {g.get('skipped', 'not run')} | | | | | "
+                         f"{g['limit']} | n/a |")
+        for spin, st in g["settings"].items():
+            reps = st["repeats"]
+
+            def col(key, fmt=".3f", reps=reps):
+                return " ".join(format(x[key], fmt) for x in reps)
+
+            ms = "; ".join(f"{x['p50_ms'][0]:.2f}, {x['p50_ms'][1]:.2f}" for x in reps)
+            lines.append(
+                f"| {g['goal']} | {spin} | {col('value')} | "
+                f"{st['min']:.3f} / {st['median']:.3f} / {st['max']:.3f} | "
+                f"{col('round_ratio')} | {ms} | {col('load_1m', '.1f')} | {g['limit']} | "
+                f"{'yes' if st['met_every_repeat'] else '**no**'} / "
+                f"{'yes' if st['met_median'] else '**no**'} |")
+    return lines
+
+
 def markdown(report: dict) -> str:
     from edgetraj.bench import format_markdown
 
@@ -148,11 +225,12 @@ def markdown(report: dict) -> str:
         f"inputs are real frames of that recording. Exported with "
         f"`export_run(..., int8=True, streaming=True, calib_samples=16)`.", "",
         "## Side by side (interleaved round by round)", "", format_markdown(r), "",
-        "## Same ORT models with thread spinning on (the Predictor's setting)", "",
+        "## Same ORT models (and OpenVINO) with thread spinning on (the Predictor's setting)",
+        "",
         "`make_session(spinning=True)` spins during a run and stops when it returns "
         "(`session.force_spinning_stop`). Spinning buys a lower p50 and, on a machine shared "
         "with other work, costs a much longer tail, which is why the comparison above runs with "
-        "it off. OpenVINO and torch are not in this pass. Under load (see the load average "
+        "it off. Torch is not in this pass. Under load (see the load average "
         "in its last lines) spinning threads are preempted mid-run and this pass's figures, "
         "ratios included, say more about the neighbours than about the models.", "",
         format_markdown(report["bench_spinning_on"]) if report.get("bench_spinning_on")
@@ -172,6 +250,12 @@ def markdown(report: dict) -> str:
         lines.append(f"| {g['goal']} | {fmt(g['value'])} | {fmt(g.get('round_ratio'))} | "
                      f"{fmt(g.get('spinning_on_value'))} | {g['limit']} | {yes(g['met'])} / "
                      f"{yes(g.get('spinning_on_met'))} |")
+    lines += ["", "### The pair goals, each pair of models alone, repeated", "",
+              "Each pass interleaves only the two models of the goal (INT8 window and step "
+              "model; ORT INT8 window and OpenVINO on the FP32 file), round by round, with "
+              "ORT thread spinning off and on; every pass is one repeat. 'p50 ratio' is "
+              "numerator p50 / denominator p50 of that pass.", ""]
+    lines += pair_goal_lines(report.get("pair_goals", []))
     soak = report.get("soak")
     lines += ["", "## Soak (INT8 window model)", ""]
     if soak:
@@ -225,6 +309,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--epochs", type=int, default=2)
     ap.add_argument("--soak", type=int, default=0, help="INT8 soak runs (e.g. 100000)")
+    ap.add_argument("--repeats", type=int, default=5,
+                    help="repeats of each pair-goal pass, per spinning setting")
     ap.add_argument("--sim-frames", type=int, default=0, help="time the simulator (0: skip)")
     ap.add_argument("--out", type=Path, default=_fixtures.ROOT / "benchmarks" / "results")
     args = ap.parse_args(argv)
@@ -248,7 +334,8 @@ def main(argv: list[str] | None = None) -> int:
         exp = _fixtures.fresh_export(run, work / "export")
         e = work / "export"
         print("run_latency: benchmarking ...", file=sys.stderr, flush=True)
-        r = run_bench([e / "model.fp32.onnx", e / "model.int8.onnx"], threads=args.threads,
+        r = run_bench([e / "model.fp32.onnx", e / "model.int8.onnx", e / "step.fp32.onnx",
+                       e / "step.int8.onnx"], threads=args.threads,
                       warmup=args.warmup, runs=args.runs, data=rec,
                       openvino=[e / "model.fp32.onnx"],
                       streaming=[(e / "encoder.fp32.onnx", e / "temporal.fp32.onnx"),
@@ -257,11 +344,15 @@ def main(argv: list[str] | None = None) -> int:
         print(format_table(r), flush=True)
         print("run_latency: the ORT models again with spinning on ...", file=sys.stderr,
               flush=True)
-        r_spin = run_bench([e / "model.fp32.onnx", e / "model.int8.onnx"], threads=args.threads,
-                           warmup=args.warmup, runs=args.runs, data=rec, spinning=True,
+        r_spin = run_bench([e / "model.fp32.onnx", e / "model.int8.onnx", e / "step.int8.onnx"],
+                           threads=args.threads, warmup=args.warmup, runs=args.runs, data=rec,
+                           spinning=True, openvino=[e / "model.fp32.onnx"],
                            streaming=[(e / "encoder.int8.onnx", e / "temporal.int8.onnx")],
                            progress=True)
         print(format_table(r_spin), flush=True)
+        pair_goals = pair_goal_passes(e, rec, args.threads, args.warmup, args.runs,
+                                      args.repeats)
+        print("\n".join(pair_goal_lines(pair_goals)), flush=True)
         soak = soak_figures(e / "model.int8.onnx", args.soak, args.threads) if args.soak \
             else None
         sim = simulator_figures(work, args.sim_frames) if args.sim_frames else \
@@ -283,6 +374,7 @@ def main(argv: list[str] | None = None) -> int:
             "export": {k: exp.get(k) for k in ("status", "size_ratio_int8_fp32", "quantization",
                                                "optimized_graph", "accuracy", "warnings")},
             "bench": r, "bench_spinning_on": r_spin, "goals": goals(r, r_spin, exp),
+            "pair_goals": pair_goals,
             "soak": soak, "training": training,
             "simulator": sim,
         }

@@ -37,6 +37,7 @@ from edgetraj.errors import EdgetrajError
 CPU_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_tile",
              "amx_int8", "amx_bf16")
 POOL_SIZE = 8  # distinct fixed-seed inputs cycled when no recording is given
+OPENVINO_SETTLE_S = 0.001  # untimed pause after each OpenVINO run (see openvino_runner)
 SEED = 0
 
 
@@ -48,6 +49,7 @@ class Runner:
     kind: str  # onnxruntime | streaming | torch | openvino
     step: Callable[[int], object]
     info: dict = field(default_factory=dict)
+    settle_s: float = 0.0  # untimed pause after each step (see openvino_runner)
 
 
 # --------------------------------------------------------------------------- statistics
@@ -114,6 +116,8 @@ def interleave(runners: Sequence[Runner], warmup: int, runs: int, pool_size: int
                     t1 = clock()
                     if row >= 0:
                         times[row, j] = t1 - t0
+                    if runner.settle_s:
+                        time.sleep(runner.settle_s)
             gc.collect(1)  # young generations only: a full pass costs ~0.1 s with torch loaded
             if end == warmup:
                 rss_after_warmup = current_rss_mb()
@@ -492,11 +496,17 @@ def openvino_runner(path, threads: int, batch: int, pool: InputPool) -> Runner:
             return None
         return v.to_string() if hasattr(v, "to_string") else str(v)
 
+    # OpenVINO's TBB workers keep spinning for a while after infer() returns: the ORT INT8
+    # window timed right after it ran 1.25x slower (0.91 vs 0.72 ms p50, 3 repeats, load
+    # 1.7) than the same model timed before it; after an untimed 1 ms pause the difference
+    # was gone. So the next runner gets the cores back before it is timed (on a device the
+    # frames are 100 ms apart anyway).
     return Runner(f"openvino {Path(path).name}", "openvino", lambda i: req.infer(feeds[i]), {
         "path": str(path), "input_shape": list(shape), "openvino": ov.__version__,
         "inference_precision": prop("INFERENCE_PRECISION_HINT"),
         "inference_threads": prop("INFERENCE_NUM_THREADS"),
-        "precision": meta.get("edgetraj.precision")})
+        "cpu_pinning": prop("ENABLE_CPU_PINNING"), "settle_after_ms": OPENVINO_SETTLE_S * 1e3,
+        "precision": meta.get("edgetraj.precision")}, settle_s=OPENVINO_SETTLE_S)
 
 
 # --------------------------------------------------------------------------- the bench

@@ -521,9 +521,12 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
                          "why": quantize.LSTM_CHOICES[lstm]},
                 "fc": {"precision": "int8-dynamic" if fc == "dynamic" else "int8-static",
                        "why": quantize.FC_CHOICES[fc]},
+                "gemm_path_convs": {"applied": types["gemm_convs"],
+                                    "why": types["gemm_convs_why"]},
             }
             qargs = dict(calibration=calibration, per_channel=per_channel,
-                         reduce_range=types["reduce_range"], lstm=lstm, fc=fc)
+                         reduce_range=types["reduce_range"], lstm=lstm, fc=fc,
+                         gemm_convs=types["gemm_convs"])
             say(f"quantizing the window model ({len(cidx)} calibration windows, {calibration})")
             m = quantize.quantize_model(work / "model.fp32.onnx", work / "model.int8.onnx", cal,
                                         work / "q", **qargs)

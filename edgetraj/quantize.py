@@ -94,8 +94,14 @@ def choose_types(cpu: dict) -> dict:
     else:
         reduce_range = False
         why = "non-x86: U8S8 without reduce_range (ARM dot-product kernels do not saturate)"
+    gemm_convs = x86 and "amx_int8" in flags
     return {"activation_type": "uint8", "weight_type": "int8", "reduce_range": reduce_range,
-            "why": why + "; U8 activations because S8 activations were 6-12x slower in ORT"}
+            "why": why + "; U8 activations because S8 activations were 6-12x slower in ORT",
+            "gemm_convs": gemm_convs,
+            "gemm_convs_why": (f"AMX-INT8 present: convs with K >= {GEMM_CONV_MIN_K} take ORT's "
+                               "im2col + QGEMM path (weight zero point -1, exact; see "
+                               "quantize.gemm_path_convs)") if gemm_convs else
+                              "no AMX-INT8: every conv on ORT's symmetric-weight VNNI kernel"}
 
 
 class ArrayReader:
@@ -134,7 +140,8 @@ def _method(calibration: str):
 
 def quantize_model(fp32_path: Path, out_path: Path, inputs: dict[str, np.ndarray],
                    work: Path, calibration: str = "minmax", per_channel: bool = True,
-                   reduce_range: bool = False, lstm: str = "dynamic", fc: str = "dynamic"):
+                   reduce_range: bool = False, lstm: str = "dynamic", fc: str = "dynamic",
+                   gemm_convs: bool = False):
     """FP32 ONNX file -> INT8 QDQ ONNX ModelProto (also written to `out_path`)."""
     import onnx
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_dynamic, quantize_static
@@ -185,6 +192,8 @@ def quantize_model(fp32_path: Path, out_path: Path, inputs: dict[str, np.ndarray
             logging.disable(logging.NOTSET)
         model = onnx.load(str(dyn))
     uint8_input_dq(model)
+    if gemm_convs:
+        gemm_path_convs(model)
     onnx.checker.check_model(model)
     onnx.save(model, str(out_path))
     return model
@@ -267,6 +276,51 @@ def _entropy_ranges(pre: Path, inputs: dict[str, np.ndarray], cache: Path) -> Pa
     calibrator.collect_data(ArrayReader(inputs))
     save_tensors_data(calibrator.compute_data(), cache)
     return cache
+
+
+# Convs whose weight matrix has at least this many rows (input channels x kernel area) get
+# the zero-point rewrite below on CPUs with AMX-INT8.
+GEMM_CONV_MIN_K = 512
+
+
+def gemm_path_convs(model, min_k: int = GEMM_CONV_MIN_K) -> list[str]:
+    """Move the big convs from ORT's symmetric-weight int8 conv kernel to its im2col + QGEMM
+    path, exactly: int8 weights q with zero point 0 become q - 1 with zero point -1 (the
+    dequantized weights are bit-identical).
+
+    ORT runs a QLinearConv whose weight zero points are all 0 on its "ConvSym" kernels
+    (AVX512-VNNI here), any other on im2col + MLAS QGEMM, which has AMX-INT8 kernels. Per
+    node, INT8 window, 1 thread (profile): the 3x3 convs with K = 576 and 1152 took 224 ->
+    122 us and 224 -> 108 us, the K = 288 conv 259 -> 232 us, but the stem (K = 48) 90 ->
+    160 us; so only convs with K >= `min_k`. Returns the rewritten weight names.
+    """
+    from onnx import numpy_helper
+
+    g = model.graph
+    inits = {t.name: t for t in g.initializer}
+    consumers: dict[str, list] = {}
+    for n in g.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    done = []
+    for dq in g.node:
+        if dq.op_type != "DequantizeLinear" or len(dq.input) < 3 or dq.input[0] not in inits \
+                or dq.input[2] not in inits:
+            continue
+        users = consumers.get(dq.output[0], [])
+        if not users or any(u.op_type != "Conv" or u.input[1] != dq.output[0] for u in users):
+            continue
+        q = numpy_helper.to_array(inits[dq.input[0]])
+        zp = numpy_helper.to_array(inits[dq.input[2]])
+        if q.dtype != np.int8 or q.ndim != 4 or zp.any() or q.min() < -127 or \
+                int(np.prod(q.shape[1:])) < min_k or len(consumers[dq.input[2]]) != 1:
+            continue
+        inits[dq.input[0]].CopyFrom(numpy_helper.from_array((q - 1).astype(np.int8),
+                                                            dq.input[0]))
+        inits[dq.input[2]].CopyFrom(numpy_helper.from_array(np.full_like(zp, -1),
+                                                            dq.input[2]))
+        done.append(dq.input[0])
+    return done
 
 
 def uint8_input_dq(model) -> int:

@@ -73,6 +73,8 @@ def test_all_files_and_report(exported_dir):
     assert og["all_convs_int8"] and og["generic_int8_ops"] == []
     assert "LSTM" not in r["files"]["step.fp32.onnx"]["nodes"]
     assert og["nodes"]["com.microsoft.DynamicQuantizeMatMul"] == 2 + 2 + 2  # enc, cells, head
+    # AMX-INT8 here: the two convs with K >= 512 take ORT's QGEMM path (zero point -1)
+    assert r["quantization"]["gemm_path_convs"]["applied"] is ("amx_int8" in r["cpu"]["flags"])
     assert r["accuracy"]["int8_step"]["windows"] == r["accuracy"]["windows"]
 
 
@@ -350,3 +352,51 @@ def test_same_run_same_bytes(trained_run, tmp_path):
     assert {k: v["sha256"] for k, v in a["files"].items()} == \
         {k: v["sha256"] for k, v in b["files"].items()}
     assert a["quantization"]["calib_data_sha256"] == b["quantization"]["calib_data_sha256"]
+
+
+def test_gemm_path_conv_rewrite_is_exact(tmp_path):
+    """quantize.gemm_path_convs: int8 weights q (zero point 0) -> q - 1 with zero point -1
+    dequantizes to the same weights, so ORT gives the same output on its other conv path;
+    small convs (K < min_k) and weights that use -128 are left alone."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from edgetraj.quantize import gemm_path_convs
+
+    rng = np.random.default_rng(0)
+
+    def conv(name, cin, k, lo=-127):
+        w = rng.integers(lo, 128, (8, cin, k, k)).astype(np.int8)
+        inits = [numpy_helper.from_array(w, f"{name}_w"),
+                 numpy_helper.from_array(rng.uniform(1e-3, 1e-2, 8).astype(np.float32),
+                                         f"{name}_s"),
+                 numpy_helper.from_array(np.zeros(8, np.int8), f"{name}_zp")]
+        nodes = [helper.make_node("DequantizeLinear", [f"{name}_w", f"{name}_s", f"{name}_zp"],
+                                  [f"{name}_wf"], axis=0),
+                 helper.make_node("Conv", ["x", f"{name}_wf"], [name], pads=[1] * 4 if k == 3
+                                  else [0] * 4)]
+        return inits, nodes
+
+    parts = [conv("big", 64, 3), conv("small", 64, 1), conv("full", 64, 3, lo=-128)]
+    g = helper.make_graph([n for _, ns in parts for n in ns], "g",
+                          [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 64, 6, 6])],
+                          [helper.make_tensor_value_info(k, TensorProto.FLOAT, None)
+                           for k in ("big", "small", "full")],
+                          [t for ts, _ in parts for t in ts])
+    model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    before = onnx.load_from_string(model.SerializeToString())
+    assert gemm_path_convs(model, min_k=512) == ["big_w"]  # 64*9 >= 512; 64*1 < 512; -128
+    zps = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+    assert (zps["big_zp"] == -1).all() and not zps["small_zp"].any()
+    x = {"x": rng.normal(0, 1, (1, 64, 6, 6)).astype(np.float32)}
+    a = _session_from(before).run(None, x)
+    b = _session_from(model).run(None, x)
+    for u, v in zip(a, b, strict=True):
+        np.testing.assert_array_equal(u, v)
+
+
+def _session_from(model):
+    import onnxruntime as ort
+
+    return ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
