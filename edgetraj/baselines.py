@@ -7,6 +7,12 @@ Both use only what the car knew at the last past frame, in its own ego frame:
   step (heading change over time), held.
 Velocity comes from the positions rather than the speed column because in the paper's data
 the speed column disagrees with the motion (16.8 km/h where positions move 1.4 km/h).
+
+- CTRV from odometry: the speed column and the yaw rate of the last past frame (what a car's
+  CAN bus gives), held. Where the speed column is right (our engine's recordings) this is
+  the stronger baseline: the last frame's speed, not the mean over the last 0.5 s step. It
+  is also exactly the prior a `model.prior = "ctrv"` network corrects
+  (TemporalHead.kinematic_prior), so it says what the images add.
 """
 
 from __future__ import annotations
@@ -56,4 +62,28 @@ def constant_turn_rate(past, t_past, offsets) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
+def constant_turn_rate_odometry(odometry, offsets) -> np.ndarray:
+    """(N, n, 2) [speed m/s, yaw rate rad/s] -> (N, H, 2): x = v sin(wt)/w, y = v (1-cos wt)/w."""
+    v = odometry[:, -1, 0, None].astype(np.float64)
+    w = odometry[:, -1, 1, None].astype(np.float64)
+    a = w * offsets[None, :]
+    small = np.abs(a) < 1e-3
+    a_safe = np.where(small, 1.0, a)
+    sx = np.where(small, 1 - a * a / 6, np.sin(a) / a_safe)
+    sy = np.where(small, a / 2, (1 - np.cos(a)) / a_safe)
+    return np.stack([v * offsets * sx, v * offsets * sy], axis=-1)
+
+
+# From the past positions (the paper's data, where the speed column is unreliable).
 BASELINES = {"constant_velocity": constant_velocity, "constant_turn_rate": constant_turn_rate}
+# Short names for tables and charts.
+SHORT_NAMES = {"constant_velocity": "CV", "constant_turn_rate": "CTRV",
+               "constant_turn_rate_odometry": "CTRV-odo"}
+
+
+def all_baselines(w) -> dict[str, np.ndarray]:
+    """Every baseline's predictions on windows `w` (N, H, 2)."""
+    out = {name: fn(w.past.astype(np.float64), w.t_past, w.offsets)
+           for name, fn in BASELINES.items()}
+    out["constant_turn_rate_odometry"] = constant_turn_rate_odometry(w.odometry, w.offsets)
+    return out

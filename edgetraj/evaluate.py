@@ -7,13 +7,12 @@ from pathlib import Path
 import numpy as np
 
 from edgetraj import metrics
-from edgetraj.baselines import BASELINES
+from edgetraj.baselines import all_baselines
 from edgetraj.dataset import load_dataset
 
 
 def baseline_predictions(w) -> dict[str, np.ndarray]:
-    return {name: fn(w.past.astype(np.float64), w.t_past, w.offsets)
-            for name, fn in BASELINES.items()}
+    return all_baselines(w)
 
 
 def evaluate_predictions(pred: np.ndarray, w) -> dict:

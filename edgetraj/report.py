@@ -76,7 +76,8 @@ def paths_figure(ds, w, preds: dict[str, np.ndarray], path: Path) -> list[str]:
     styles = {"truth": dict(color="tab:blue", marker="o", lw=2.5), "CNN-LSTM": dict(
         color="tab:red", marker="s", lw=2), "CNN-LSTM INT8": dict(color="tab:orange", ls="--", lw=1.5),
         "constant_velocity": dict(color="grey", ls=":", lw=1.5),
-        "constant_turn_rate": dict(color="black", ls="-.", lw=1)}
+        "constant_turn_rate": dict(color="black", ls="-.", lw=1),
+        "constant_turn_rate_odometry": dict(color="tab:green", ls="-.", lw=1)}
     for ax, (tag, i) in zip(axes[0], chosen, strict=True):
         frame = ds.frames[w.frame_idx[i, -1]]
         h, wd = frame.shape[:2]
@@ -213,18 +214,18 @@ def format_safety(rep: dict) -> str:
     for name, b in rep["fp32"].get("baselines", {}).items():
         lines.append(row(name, b))
     lines += ["", "Per scenario tag (tag at the last past frame), ADE / FDE in metres:", "",
-              "| tag | windows | CNN-LSTM | constant velocity | constant turn rate |",
-              "|---|---|---|---|---|"]
+              "| tag | windows | CNN-LSTM | " + " | ".join(
+                  n.replace("_", " ") for n in rep["fp32"].get("baselines", {})) + " |",
+              "|---|---|---|" + "---|" * len(rep["fp32"].get("baselines", {}))]
     bl = rep["fp32"].get("baselines", {})
     for tag, m in rep["fp32"]["per_tag"].items():
         if not m["windows"]:
-            lines.append(f"| {tag} | 0 | | | |")
+            lines.append(f"| {tag} | 0 | |" + " |" * len(bl))
             continue
 
         def cell(x):
             return f"{x['ade_m']:.2f} / {x['fde_m']:.2f}"
 
         lines.append(f"| {tag} | {m['windows']} | {cell(m)} | "
-                     f"{cell(bl['constant_velocity']['per_tag'][tag])} | "
-                     f"{cell(bl['constant_turn_rate']['per_tag'][tag])} |")
+                     + " | ".join(cell(b["per_tag"][tag]) for b in bl.values()) + " |")
     return "\n".join(lines) + "\n"

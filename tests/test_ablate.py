@@ -18,7 +18,7 @@ def test_ablation_table_and_json(synthetic_recording, tmp_path):
     v = lv["variants"]["2"]
     assert v["seeds"] == 2 and v["ade_m"] > 0 and v["ade_m_std"] is not None
     assert lv["variants"]["1"]["parameters"] < v["parameters"]  # one LSTM layer fewer
-    assert set(lv["baselines"]) == {"constant_velocity", "constant_turn_rate"}
+    assert set(lv["baselines"]) == {"constant_velocity", "constant_turn_rate", "constant_turn_rate_odometry"}
     md = (out / "ablation.md").read_text()
     assert "CNN-LSTM, 2 LSTM layers" in md and "constant_velocity" in md
     assert (out / "ablation.png").read_bytes()[:4] == b"\x89PNG"

@@ -118,7 +118,7 @@ def test_cli_train_evaluate_end_to_end(synthetic_recording, tmp_path):
     out = json.loads(r.output)
     for key in ("armse", "amape", "aed", "ade_m", "fde_m", "windows", "baselines"):
         assert key in out
-    assert set(out["baselines"]) == {"constant_velocity", "constant_turn_rate"}
+    assert set(out["baselines"]) == {"constant_velocity", "constant_turn_rate", "constant_turn_rate_odometry"}
     assert out["windows"] > 0 and out["ade_m"] > 0
     import cv2
 
@@ -220,6 +220,10 @@ def test_kinematic_prior_is_constant_turn_rate_and_the_network_learns_a_correcti
     np.testing.assert_allclose(prior[0, :, 1], v / w * (1 - np.cos(w * t)), rtol=1e-5)
     np.testing.assert_allclose(prior[1, :, 0], v * t, rtol=1e-5)
     assert np.all(np.abs(prior[1, :, 1]) < 1e-4)
+    # the same formula as the odometry CTRV baseline the reports compare against
+    from edgetraj.baselines import constant_turn_rate_odometry
+
+    np.testing.assert_allclose(constant_turn_rate_odometry(odo.numpy(), t), prior, atol=1e-5)
 
     # zero correction -> the prior itself, in metres, before and after folding for export
     with torch.no_grad():
