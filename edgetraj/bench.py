@@ -543,9 +543,9 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
     """Benchmark window models (and optionally streaming pairs, OpenVINO on ONNX files, the
     torch eager model of a run) interleaved on `threads` pinned cores.
 
-    `streaming` is one (encoder, temporal) pair or a list of pairs. `spinning` None means:
-    ORT thread spinning on for a lone window session, off as soon as two or more sessions run
-    back to back (measured in the export issue: a spinning pool starves the next session).
+    `streaming` is one (encoder, temporal) pair or a list of pairs. `spinning` None means
+    the Predictor's default, ORT thread spinning off (spinning bought ~20 % p50 only on an
+    idle machine and cost a 3x longer p90, and under load even the p50, see docs/bench.md).
     Returns a JSON-ready dict (see docs/bench.md for the keys).
     """
     for name, v, lo in (("--warmup", warmup, 0), ("--runs", runs, 1), ("--batch", batch, 1)):
@@ -556,9 +556,8 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
     if not (models or pairs or torch_run or openvino):
         raise EdgetrajError("nothing to benchmark: give MODEL.onnx, --streaming or --torch")
     cores = pin_cores(threads)
-    n_sessions = len(models) + 2 * len(pairs)
     if spinning is None:
-        spinning = n_sessions == 1 and not openvino and not torch_run
+        spinning = False
     before = _pin_process(cores)
     pool = InputPool(batch, data)
     skipped = []

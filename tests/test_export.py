@@ -400,3 +400,15 @@ def _session_from(model):
     import onnxruntime as ort
 
     return ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+
+
+def test_budget_counts_the_step_model_as_one_streaming_frame(exported_dir):
+    """`edgetraj budget step.int8.onnx`: one frame = the encoder on it + one LSTM time step
+    for each of the n windows in progress = the pair's encoder call + n-step temporal run."""
+    from edgetraj.budget.counter import count_model
+
+    step = count_model(exported_dir / "step.int8.onnx")
+    enc = count_model(exported_dir / "encoder.int8.onnx")
+    tmp = count_model(exported_dir / "temporal.int8.onnx")
+    assert step.total_macs == enc.total_macs + tmp.total_macs
+    assert step.macs_by_precision["int8"] >= enc.macs_by_precision["int8"]  # cells int8 too

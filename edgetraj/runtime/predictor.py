@@ -63,8 +63,9 @@ class Predictor:
 
     `source_size` is the camera's (width, height): frames of any other size are refused
     (None accepts any 4:3 frame, resized like training's frame cache does).
-    `threads` / `spinning` go to `edgetraj.runtime.session.make_session`; spinning defaults
-    to on for one session (window or step) and off for the pair (two sessions back to back).
+    `threads` / `spinning` go to `edgetraj.runtime.session.make_session`. Spinning defaults
+    to off: it bought ~20 % p50 only on an otherwise idle machine and cost a 3x longer p90
+    whenever anything else ran (docs/bench.md); pass spinning=True on a dedicated device.
     """
 
     def __init__(self, model, threads: int = 2, spinning: bool | None = None,
@@ -109,7 +110,7 @@ class Predictor:
             raise EdgetrajError(f"{paths[-1]}: {P}offsets_s has {len(self.offsets_s)} entries, "
                                 f"horizon is {self.horizon}")
         if spinning is None:
-            spinning = len(paths) == 1
+            spinning = False
         self.sessions = [make_session(p, threads=threads, spinning=spinning) for p in paths]
         self._check_io()
         if self.kind == "step":

@@ -13,8 +13,10 @@ issue's measurements on a 2-core Xeon:
   `run()` returns steals the cores from the next session (two sessions back to back, as in
   streaming: p90 4.7 ms vs 1.0 ms in the export issue). So with spinning on we also set
   `session.force_spinning_stop`: the pool spins during a run and stops the moment it returns
-  (idle between frames on a device, and no starving of the next session). `spinning=False`
-  remains for a loaded machine, where spinning threads fight other processes for the cores.
+  (idle between frames on a device, and no starving of the next session). The Predictor
+  and `edgetraj bench` nevertheless default to spinning off: on a machine where anything
+  else runs, a preempted spinning worker stalls the op it holds (p90 ~3x longer, and at load
+  5 even the INT8 window's p50 0.85-1.82 ms vs 0.94-0.98 ms off; docs/bench.md).
 """
 
 from __future__ import annotations
