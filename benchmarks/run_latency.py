@@ -225,12 +225,13 @@ def markdown(report: dict) -> str:
         f"inputs are real frames of that recording. Exported with "
         f"`export_run(..., int8=True, streaming=True, calib_samples=16)`.", "",
         "## Side by side (interleaved round by round)", "", format_markdown(r), "",
-        "## Same ORT models (and OpenVINO) with thread spinning on (the Predictor's setting)",
+        "## Same ORT models (and OpenVINO) with ORT thread spinning on",
         "",
         "`make_session(spinning=True)` spins during a run and stops when it returns "
-        "(`session.force_spinning_stop`). Spinning buys a lower p50 and, on a machine shared "
-        "with other work, costs a much longer tail, which is why the comparison above runs with "
-        "it off. Torch is not in this pass. Under load (see the load average "
+        "(`session.force_spinning_stop`). Spinning buys a lower p50 on an idle machine and, on "
+        "a machine shared with other work, costs a much longer tail, which is why the "
+        "Predictor and `edgetraj bench` default to off (the comparison above). Torch is not "
+        "in this pass. Under load (see the load average "
         "in its last lines) spinning threads are preempted mid-run and this pass's figures, "
         "ratios included, say more about the neighbours than about the models.", "",
         format_markdown(report["bench_spinning_on"]) if report.get("bench_spinning_on")
