@@ -294,6 +294,20 @@ def test_odometry_models_take_a_second_input(synthetic_recording, tmp_path):
         assert s.get_inputs()[1].shape[1:] == [3, 2]
         assert read_metadata(out / name)["edgetraj.odometry"] is True
     assert [i.name for i in _session(out / "encoder.int8.onnx").get_inputs()] == ["frame"]
+    # the Predictor streams the step model with odometry like the window model
+    import cv2
+
+    from edgetraj.recording import load_recording
+    from edgetraj.runtime.predictor import Predictor
+
+    rec = load_recording(synthetic_recording)
+    win, step = Predictor(out / "model.fp32.onnx"), Predictor(out / "step.fp32.onnx")
+    for i in range(5):
+        img, odo = cv2.imread(str(rec.image_path(i))), [1.0 + i, 0.1 * i]
+        a, b = win.push(img, odometry=odo), step.push(img, odometry=odo)
+        assert (a is None) == (b is None) == (i < 2)
+        if a is not None:
+            np.testing.assert_allclose(b, a, atol=1e-4)
     # a later FP32-only export into the same folder removes the stale INT8 files
     export_run(run, out, int8=False, streaming=False)
     assert sorted(p.name for p in out.iterdir()) == ["export.json", "model.fp32.onnx"]
