@@ -96,7 +96,7 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
     t0 = float(rec.t[0])
     if fps is None:  # real time: one video frame per recorded frame at its median spacing
         fps = 1.0 / float(np.median(np.diff(rec.t))) if len(rec) > 1 else 1.0
-    label = f"{Path(_describe(model)).name if p.kind == 'window' else 'streaming pair'} " \
+    label = f"{Path(_describe(model)).name if p.kind in ('window', 'step') else 'streaming pair'} " \
             f"({p.precision}, {p.kind})"
 
     rows: list[dict] = []

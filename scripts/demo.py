@@ -60,8 +60,7 @@ def main() -> None:
                             "--streaming", str(export / "encoder.int8.onnx"),
                             str(export / "temporal.int8.onnx")], timings, capture_json=True)
     bench = run("bench", ["bench", str(export / "model.fp32.onnx"), str(export / "model.int8.onnx"),
-                          "--streaming", str(export / "encoder.int8.onnx"),
-                          str(export / "temporal.int8.onnx"), "--runs", "300", "--warmup", "30",
+                          str(export / "step.int8.onnx"), "--runs", "300", "--warmup", "30",
                           "--json"], timings, capture_json=True)
     pr = run("predict", ["predict", "--model", str(export / "model.int8.onnx"), "--data", str(rec),
                          "--out", str(pred_dir), "--video", "--every", "50", "--json"], timings,

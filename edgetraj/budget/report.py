@@ -114,7 +114,7 @@ def format_report(r: dict) -> str:
     dev = r["device_profile"]
     lines = [f"convention: {CONVENTION}",
              f"device: {dev['name']}: {dev['description']} ({dev['source']})", ""]
-    lines += _block(r, "window model")
+    lines += _block(r, "model")
     if "layers" in r:
         lines += _table(r["layers"])
     if "streaming" in r:
