@@ -108,7 +108,10 @@ def _int8_metrics(run_dir: Path, export_dir: Path, ds, w) -> dict:
 
 
 def _aggregate(runs: list[dict]) -> dict:
-    agg = {"seeds": len(runs), "parameters": runs[0].get("parameters")}
+    agg = {"seeds": len(runs), "parameters": runs[0].get("parameters"),
+           # per seed too: with a few seeds, the spread says more than mean +- std
+           "per_seed": [{"ade_m": r["ade_m"], "fde_m": r["fde_m"],
+                         "missed_stop_rate": r["stops"]["missed_stop_rate"]} for r in runs]}
     for k in METRIC_KEYS:
         agg[k], agg[k + "_std"] = _mean_std([r[k] for r in runs])
     for k in ("missed_stop_rate", "stop_position_error_m"):

@@ -17,6 +17,8 @@ def test_ablation_table_and_json(synthetic_recording, tmp_path):
     assert set(lv["variants"]) == {"1", "2"}
     v = lv["variants"]["2"]
     assert v["seeds"] == 2 and v["ade_m"] > 0 and v["ade_m_std"] is not None
+    seeds = [x["ade_m"] for x in v["per_seed"]]
+    assert len(seeds) == 2 and abs(sum(seeds) / 2 - v["ade_m"]) < 1e-9
     assert lv["variants"]["1"]["parameters"] < v["parameters"]  # one LSTM layer fewer
     assert set(lv["baselines"]) == {"constant_velocity", "constant_turn_rate", "constant_turn_rate_odometry"}
     md = (out / "ablation.md").read_text()
