@@ -272,7 +272,9 @@ def train(data, out, config_path, overrides, resume, quiet):
     cfg = load_config(config_path, list(overrides))
     run = train_run(list(data), out, cfg, resume=resume, progress=not quiet,
                     log=lambda m: click.echo(m, err=True))
-    click.echo(f"run {out}: best epoch {run['best_epoch']} (val loss {run['best_val_loss']:.4f}), "
+    sel = run["selected_on"]
+    click.echo(f"run {out}: best epoch {run['best_epoch']} ({sel.replace('_', ' ')} "
+               f"{run['best_' + sel]:.4f}), "
                f"{run['parameters']:,} parameters, windows {run['windows']}")
 
 

@@ -73,7 +73,12 @@ class TrainConfig:
     # a resumed run follows the same curve); "constant": lr throughout.
     lr_schedule: str = "constant"
     weight_decay: float = 1e-4
-    patience: int = 6     # early stopping on validation loss
+    patience: int = 6     # early stopping on the selection score below
+    # What picks the kept checkpoint and drives early stopping: "val_loss" (MSE of the
+    # normalised outputs) or "val_ade" (mean Euclidean error in metres on the val split).
+    # With the kinematic prior the loss is dominated by the few braking windows and picks
+    # checkpoints that are worse on average ADE (docs/results.md).
+    select: str = "val_loss"
     seed: int = 0
     threads: int = 2
     # Small random shifts of the whole window's frames (pixels at model resolution); helps
@@ -189,6 +194,7 @@ def validate(cfg: Config) -> None:
         (0 <= m.lstm_dropout < 1 and 0 <= m.fc_dropout < 1, "dropouts must be in [0, 1)"),
         (m.prior in ("none", "ctrv"), "model.prior must be none or ctrv"),
         (m.prior == "none" or m.odometry, "model.prior = ctrv needs model.odometry = true"),
+        (t.select in ("val_loss", "val_ade"), "train.select must be val_loss or val_ade"),
         (t.lr_schedule in ("constant", "cosine"), "train.lr_schedule must be constant or cosine"),
         (t.optimizer in ("adam", "nadam"), "train.optimizer must be adam or nadam"),
         (t.batch_size >= 1 and t.epochs >= 1, "train.batch_size and train.epochs must be >= 1"),

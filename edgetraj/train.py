@@ -205,8 +205,9 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
                "val_ade_m": f"{val_ade:.4f}", "lr": f"{lr:.3g}",
                "seconds": f"{time.perf_counter() - t0:.2f}"}
         rows.append(row)
-        if val_loss < best_val - 1e-6:
-            best_val, best_epoch, stale = val_loss, epoch, 0
+        score = val_ade if cfg.train.select == "val_ade" else val_loss
+        if score < best_val - 1e-6:
+            best_val, best_epoch, stale = score, epoch, 0
             _save_state_dict(model.state_dict(), out / "model.safetensors")
         else:
             stale += 1
@@ -224,7 +225,8 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
         if stale >= cfg.train.patience:
             log(f"early stop at epoch {epoch}: no val improvement for {stale} epochs")
             break
-    run |= {"best_epoch": best_epoch, "best_val_loss": best_val,
+    run |= {"best_epoch": best_epoch, "selected_on": cfg.train.select,
+            "best_" + cfg.train.select: best_val,
             "epochs_run": int(rows[-1]["epoch"]) if rows else 0}
     write_json(out / "run.json", run)
     return run

@@ -261,3 +261,22 @@ def test_cosine_schedule_falls_from_lr_to_a_hundredth():
     assert lrs[0] == 0.01 and abs(lrs[-1] - 1e-4) < 1e-12
     assert all(a > b for a, b in zip(lrs, lrs[1:], strict=False))
     assert epoch_lr(tiny_config("train.lr=0.01"), 4) == 0.01
+
+
+def test_select_on_val_ade_keeps_the_epoch_with_the_lowest_val_ade(synthetic_recording, tmp_path):
+    import json
+
+    import numpy as np
+    from conftest import tiny_config
+
+    from edgetraj.train import train
+
+    run = tmp_path / "run"
+    train([synthetic_recording], run, tiny_config("train.epochs=4", "train.select=val_ade"),
+          progress=False, log=lambda m: None)
+    rows = _metrics(run)
+    ade = [float(r["val_ade_m"]) for r in rows]
+    best = json.loads((run / "run.json").read_text())
+    assert best["selected_on"] == "val_ade"
+    assert best["best_epoch"] == 1 + int(np.argmin(ade))
+    assert best["best_val_ade"] == pytest.approx(min(ade), abs=1e-4)
