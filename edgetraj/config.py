@@ -61,6 +61,10 @@ class ModelConfig:
     # "ctrv": learn a correction to a constant-turn-rate extrapolation of the last odometry
     # sample (needs odometry); "none": learn the whole trajectory (the paper's setting).
     prior: str = "none"
+    # With the prior: below this last-frame speed (m/s) the output is the prior itself (the
+    # car stays put) and the correction is off; 0 disables. The correction otherwise
+    # predicts creep while standing (docs/results.md, "Predict standstill at standstill").
+    standstill_speed: float = 0.0
 
 
 @dataclass
@@ -194,6 +198,8 @@ def validate(cfg: Config) -> None:
         (0 <= m.lstm_dropout < 1 and 0 <= m.fc_dropout < 1, "dropouts must be in [0, 1)"),
         (m.prior in ("none", "ctrv"), "model.prior must be none or ctrv"),
         (m.prior == "none" or m.odometry, "model.prior = ctrv needs model.odometry = true"),
+        (m.standstill_speed >= 0 and (m.standstill_speed == 0 or m.prior != "none"),
+         "model.standstill_speed needs model.prior = ctrv (and must be >= 0)"),
         (t.select in ("val_loss", "val_ade"), "train.select must be val_loss or val_ade"),
         (t.lr_schedule in ("constant", "cosine"), "train.lr_schedule must be constant or cosine"),
         (t.optimizer in ("adam", "nadam"), "train.optimizer must be adam or nadam"),

@@ -194,9 +194,8 @@ def _step_module(encoder, temporal, n: int):
                 x, c = cell(x, h0[k], c0[k])
                 hs.append(x)
                 cs.append(c)
-            y = temporal.head(x[n - 1:])  # the run that started n-1 frames ago is done
-            if temporal.prior != "none":  # as TemporalHead.forward (last frame's odometry)
-                y = y + temporal.kinematic_prior(odometry[:, None]) * temporal.prior_scale
+            # the run that started n-1 frames ago is done; head + prior as TemporalHead.forward
+            y = temporal.output(x[n - 1:], None if odometry is None else odometry[:, None])
             return y, torch.stack(hs)[:, :n - 1], torch.stack(cs)[:, :n - 1]
 
     return Step().eval()

@@ -107,6 +107,9 @@ class TemporalHead(nn.Module):
             # the prior (metres) enters in the head's normalised units: 1 / target_std while
             # training, 1 once the de-normalisation is folded into the last layer
             self.register_buffer("prior_scale", torch.ones(2 * horizon))
+        self.standstill_speed = m.standstill_speed
+        if self.prior != "none" and m.standstill_speed > 0:
+            self.register_buffer("mean_scaled", torch.zeros(2 * horizon))
 
     def kinematic_prior(self, odometry: torch.Tensor) -> torch.Tensor:
         """(B, n, 2) [speed m/s, yaw rate rad/s] -> (B, 2H) CTRV positions in the ego frame of
@@ -125,10 +128,23 @@ class TemporalHead(nn.Module):
         if self.odometry:
             features = torch.cat([features, odometry], dim=-1)
         out, _ = self.lstm(features)
-        y = self.head(out[:, -1])
-        if self.prior != "none":
-            y = y + self.kinematic_prior(odometry) * self.prior_scale
-        return y
+        return self.output(out[:, -1], odometry)
+
+    def output(self, hidden: torch.Tensor, odometry: torch.Tensor | None) -> torch.Tensor:
+        """Last LSTM hidden state (B, hidden) -> 2H outputs: the head, plus the prior, with
+        the correction switched off at standstill. The one place the streaming step model
+        (export._step_module) shares with forward()."""
+        y = self.head(hidden)
+        if self.prior == "none":
+            return y
+        if self.standstill_speed > 0:
+            # below standstill_speed the car stands and the output is the prior (zero motion):
+            # in metres, prior + moving * correction; in normalised units the correction's
+            # mean term needs the same switch (mean_scaled = target_mean / target_std, 0 once
+            # the de-normalisation is folded into the last layer)
+            moving = (odometry[:, -1, 0:1] >= self.standstill_speed).to(y.dtype)
+            y = moving * y + (moving - 1) * self.mean_scaled
+        return y + self.kinematic_prior(odometry) * self.prior_scale
 
 
 class TrajectoryNet(nn.Module):
@@ -171,6 +187,8 @@ class TrajectoryNet(nn.Module):
         self.target_std.copy_(std)
         if self.temporal.prior != "none":
             self.temporal.prior_scale.copy_(1.0 / std)
+        if hasattr(self.temporal, "mean_scaled"):
+            self.temporal.mean_scaled.copy_(mean / std)
 
     @torch.no_grad()
     def fold_denormalisation_(self) -> None:
@@ -181,6 +199,8 @@ class TrajectoryNet(nn.Module):
         last.bias.mul_(self.target_std).add_(self.target_mean)
         if self.temporal.prior != "none":
             self.temporal.prior_scale.fill_(1.0)
+        if hasattr(self.temporal, "mean_scaled"):
+            self.temporal.mean_scaled.zero_()
         self.target_std.fill_(1.0)
         self.target_mean.zero_()
 

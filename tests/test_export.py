@@ -313,9 +313,11 @@ def test_odometry_models_take_a_second_input(synthetic_recording, tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["export.json", "model.fp32.onnx"]
 
 
-def test_kinematic_prior_models_export_with_parity(synthetic_recording, tmp_path):
+@pytest.mark.parametrize("standstill", ["0", "0.5"])
+def test_kinematic_prior_models_export_with_parity(synthetic_recording, tmp_path, standstill):
     """model.prior = ctrv adds the CTRV extrapolation (Sin/Cos/Where on the odometry) after
-    the folded de-normalisation: the ONNX models still match torch and each other."""
+    the folded de-normalisation, optionally switched to the bare prior at standstill: the
+    ONNX models (window, streaming, step) still match torch and each other."""
     from conftest import tiny_config
 
     from edgetraj.export import export_run
@@ -323,7 +325,8 @@ def test_kinematic_prior_models_export_with_parity(synthetic_recording, tmp_path
 
     run = tmp_path / "run"
     train([synthetic_recording], run,
-          tiny_config("model.odometry=true", "model.prior=ctrv", "train.epochs=1"),
+          tiny_config("model.odometry=true", "model.prior=ctrv", "train.epochs=1",
+                      f"model.standstill_speed={standstill}"),
           progress=False, log=lambda m: None)
     r = export_run(run, tmp_path / "exp", int8=True, streaming=True, calib_samples=4)
     assert r["status"] == "ok", r["failure"]
@@ -331,6 +334,18 @@ def test_kinematic_prior_models_export_with_parity(synthetic_recording, tmp_path
     assert r["parity"]["streaming_vs_window_fp32_max_abs_m"] < 1e-5
     assert r["parity"]["step_vs_window_fp32_max_abs_m"] < 1e-5
     assert r["files"]["model.fp32.onnx"]["nodes"]["Sin"] == 1
+    if standstill != "0":  # the gate is in the graph: a standing car gets exactly no motion
+        import numpy as np
+
+        for name in ("model.fp32.onnx", "model.int8.onnx"):
+            sess = _session(tmp_path / "exp" / name)
+            shape = sess.get_inputs()[0].shape
+            frames = np.random.default_rng(0).integers(0, 255, (2, *shape[1:]), dtype=np.uint8)
+            odo = np.zeros((2, shape[1], 2), np.float32)
+            odo[1, :, 0] = 3.0
+            y = sess.run(None, {sess.get_inputs()[0].name: frames, "odometry": odo})[0]
+            assert np.abs(y[0]).max() == 0, name
+            assert np.abs(y[1]).max() > 0.1, name
 
 
 def test_types_follow_cpu_flags_and_reduce_range_applies(exported_dir, trained_run, tmp_path):

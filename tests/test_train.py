@@ -280,3 +280,40 @@ def test_select_on_val_ade_keeps_the_epoch_with_the_lowest_val_ade(synthetic_rec
     assert best["selected_on"] == "val_ade"
     assert best["best_epoch"] == 1 + int(np.argmin(ade))
     assert best["best_val_ade"] == pytest.approx(min(ade), abs=1e-4)
+
+
+def test_standstill_gate_outputs_the_prior_below_the_speed_and_survives_the_fold():
+    """model.standstill_speed: a standing car (last speed below it) gets exactly the prior
+    (no motion) whatever the network says; a moving one gets prior + correction."""
+    import numpy as np
+    import torch
+    from conftest import tiny_config
+
+    from edgetraj.model import build_model
+
+    cfg = tiny_config("model.odometry=true", "model.prior=ctrv", "model.standstill_speed=0.1")
+    net = build_model(cfg).eval()
+    h2 = 2 * cfg.data.horizon
+    net.set_target_normalisation_(torch.linspace(0.5, 2.0, h2), torch.full((h2,), 0.5))
+    n = cfg.data.n_past
+    odo = torch.tensor([[[3.0, 0.0]] * (n - 1) + [[0.05, 0.0]],   # standing (0.05 m/s)
+                        [[3.0, 0.0]] * (n - 1) + [[3.0, 0.1]]])   # moving
+    frames = torch.randint(0, 255, (2, n, cfg.data.image_height, cfg.data.image_width, 3),
+                           dtype=torch.uint8)
+    prior = net.temporal.kinematic_prior(odo)
+    with torch.no_grad():
+        before = net(frames, odo)
+        np.testing.assert_allclose(before[0].numpy(), prior[0].numpy(), atol=1e-6)
+        assert (before[1] - prior[1]).abs().max() > 1e-3  # the correction is on when moving
+        net.fold_denormalisation_()
+        np.testing.assert_allclose(net(frames, odo).numpy(), before.numpy(), atol=1e-5)
+
+
+def test_standstill_gate_needs_the_prior():
+    import pytest
+    from conftest import tiny_config
+
+    from edgetraj.errors import EdgetrajError
+
+    with pytest.raises(EdgetrajError, match="standstill_speed needs model.prior"):
+        tiny_config("model.standstill_speed=0.1")
