@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from edgetraj.atomic import write_json, write_text
-from edgetraj.baselines import SHORT_NAMES
+from edgetraj.baselines import SHORT_NAMES, all_baselines
 from edgetraj.config import Config, apply_overrides, validate
 from edgetraj.dataset import load_dataset
-from edgetraj.evaluate import baseline_predictions
 from edgetraj.safety import stop_metrics
 
 METRIC_KEYS = ("armse", "amape", "aed", "ade_m", "fde_m")
@@ -55,7 +54,7 @@ def run_ablation(levels: dict[str, list], out: str | Path, lstm_layers=(1, 2, 3,
     for level, paths in levels.items():
         ds = load_dataset(paths, base.data)
         w = ds.split("test")
-        base_preds = baseline_predictions(w)
+        base_preds = all_baselines(w)
         lv = {"test_windows": len(w),
               "baselines": {n: metrics.summary(p, w.target) | {"stops": stop_metrics(p, w)}
                             for n, p in base_preds.items()},

@@ -11,15 +11,11 @@ from edgetraj.baselines import all_baselines
 from edgetraj.dataset import load_dataset
 
 
-def baseline_predictions(w) -> dict[str, np.ndarray]:
-    return all_baselines(w)
-
-
 def evaluate_predictions(pred: np.ndarray, w) -> dict:
     """Metrics of `pred` on windows `w`, with the baselines on the same windows."""
     out = metrics.summary(pred, w.target)
     out["baselines"] = {name: metrics.summary(p, w.target)
-                        for name, p in baseline_predictions(w).items()}
+                        for name, p in all_baselines(w).items()}
     return out
 
 
@@ -35,7 +31,7 @@ def evaluate_run(run: str | Path, data_paths, split: str = "test", plot: Path | 
     if plot is not None and len(w):
         from edgetraj.viz import paths_figure
 
-        paths_figure(ds, w, pred, plot, baselines=baseline_predictions(w))
+        paths_figure(ds, w, pred, plot, baselines=all_baselines(w))
         out["plot"] = str(plot)
     return out
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from edgetraj.atomic import atomic_path, write_json, write_text
-from edgetraj.evaluate import baseline_predictions
+from edgetraj.baselines import all_baselines
 from edgetraj.safety import safety_report, stopping_windows
 
 
@@ -179,7 +179,7 @@ def make_report(run: Path, data, out: Path, int8_model: Path | None = None) -> d
     ds = load_dataset(list(data), cfg.data)
     w = ds.split("test")
     pred = predict(model, ds, w)
-    base = baseline_predictions(w)
+    base = all_baselines(w)
     rep = {"run": str(run), "data": [str(d) for d in data], "test_windows": len(w),
            "fp32": safety_report(pred, w, base)}
     preds = {"CNN-LSTM": pred}
