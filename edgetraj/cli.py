@@ -226,10 +226,12 @@ def predict(model, streaming, data, out, video, every, fps, threads, overwrite, 
 @click.option("--network", default="ring", show_default=True, help="Shipped road network.")
 @click.option("--osm", type=click.Path(), help="Drive on an OpenStreetMap extract instead.")
 @click.option("--sensor-noise", is_flag=True, help="Add seeded Gaussian IMU/gyro noise.")
+@click.option("--camera-ahead", type=float, default=0.0, show_default=True,
+              help="Metres the BEV camera sits ahead of the ego (0: the paper's camera).")
 @click.option("--overwrite", is_flag=True, help="Replace a non-empty --out folder.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def simulate(level, out, seed, frames, frame_interval, network, osm, sensor_noise, overwrite,
-             quiet):
+def simulate(level, out, seed, frames, frame_interval, network, osm, sensor_noise, camera_ahead,
+             overwrite, quiet):
     """Simulate a Level 1/2 recording with SUMO and the BEV camera renderer."""
     import sys
 
@@ -242,7 +244,8 @@ def simulate(level, out, seed, frames, frame_interval, network, osm, sensor_nois
 
         r = run_simulation(out, level=int(level), seed=seed, frames=frames,
                            frame_interval=frame_interval, network=network, osm=osm,
-                           overwrite=overwrite, sensor_noise=sensor_noise, on_frame=on_frame)
+                           overwrite=overwrite, sensor_noise=sensor_noise,
+                           camera_ahead_m=camera_ahead, on_frame=on_frame)
     tags = ", ".join(f"{k} {v}" for k, v in r["tags"].items())
     click.echo(f"recording {out}: {r['frames']} frames in {r['timings']['total_s']:.1f} s "
                f"(teleports {r['traffic']['teleports']}, passes {r['traffic']['passes']}); "

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edgetraj.camera import recording_camera_ahead_m
 from edgetraj.config import DataConfig
 from edgetraj.errors import EdgetrajError
 from edgetraj.frames import load_frames
@@ -20,6 +21,7 @@ class Dataset:
     frames: np.ndarray   # (F, H, W, 3) uint8, all recordings concatenated
     windows: Windows     # frame_idx points into `frames`
     sources: list[dict]  # per recording: table path, frames, sha256 of the table
+    camera_ahead_m: float = 0.0  # the recordings' camera offset (edgetraj.camera), all equal
 
     def split(self, name: str) -> Windows:
         return self.windows.select(self.windows.split == SPLIT_NAMES[name])
@@ -47,7 +49,13 @@ def load_dataset(paths, cfg: DataConfig, progress: bool = False, with_frames: bo
         offsets.append(total)
         total += len(rec)
         sources.append({"table": str(rec.table_path), "frames": len(rec),
-                        "windows": len(w), "sha256": table_hash(rec.table_path)})
+                        "windows": len(w), "sha256": table_hash(rec.table_path),
+                        "camera_ahead_m": recording_camera_ahead_m(rec.root)})
+    aheads = {s["camera_ahead_m"] for s in sources}
+    if len(aheads) > 1:  # one model sees one camera: mixing them would blur what it learns
+        raise EdgetrajError("--data: the recordings come from different cameras (camera_ahead_m "
+                            + ", ".join(f"{Path(s['table']).parent}: {s['camera_ahead_m']:g} m"
+                                        for s in sources) + "); give recordings of one camera")
     all_frames = (np.concatenate(frames) if len(frames) > 1 else frames[0]) if with_frames else \
         np.zeros((0, cfg.image_height, cfg.image_width, 3), np.uint8)
-    return Dataset(all_frames, concat_windows(parts, offsets), sources)
+    return Dataset(all_frames, concat_windows(parts, offsets), sources, aheads.pop())

@@ -55,12 +55,12 @@ def box_corners(centre: np.ndarray, heading: float, length: float = EGO_LENGTH_M
     return np.asarray(centre, dtype=np.float64) + half @ rot.T
 
 
-def _pix(xy, w: int, h: int) -> np.ndarray:
-    return np.round(ego_to_pixel(xy, w, h)).astype(np.int32)
+def _pix(xy, w: int, h: int, ahead_m: float = 0.0) -> np.ndarray:
+    return np.round(ego_to_pixel(xy, w, h, ahead_m=ahead_m)).astype(np.int32)
 
 
 def draw_footprints(img: np.ndarray, xy: np.ndarray, colour, frame_w: int, frame_h: int,
-                    label: str | None = None, weight: int = 2) -> None:
+                    label: str | None = None, weight: int = 2, ahead_m: float = 0.0) -> None:
     """Boxes, centre dots and the path line for future positions (H, 2) in metres.
 
     `weight` is the line width at 800 px; the truth is drawn wider than the prediction on
@@ -72,14 +72,14 @@ def draw_footprints(img: np.ndarray, xy: np.ndarray, colour, frame_w: int, frame
     thick = max(1, round(weight * scale))
     heads = path_headings(xy)
     # The last box filled translucent: the final position is the one a reader looks for.
-    last = _pix(box_corners(xy[-1], heads[-1]), frame_w, frame_h)
+    last = _pix(box_corners(xy[-1], heads[-1]), frame_w, frame_h, ahead_m)
     tint = img.copy()
     cv2.fillPoly(tint, [last], colour, cv2.LINE_AA)
     cv2.addWeighted(tint, 0.35, img, 0.65, 0, dst=img)
     for p, hd in zip(xy, heads, strict=True):
-        cv2.polylines(img, [_pix(box_corners(p, hd), frame_w, frame_h)], True, colour, thick,
+        cv2.polylines(img, [_pix(box_corners(p, hd), frame_w, frame_h, ahead_m)], True, colour, thick,
                       cv2.LINE_AA)
-    line = _pix(np.vstack([[0.0, 0.0], xy]), frame_w, frame_h)
+    line = _pix(np.vstack([[0.0, 0.0], xy]), frame_w, frame_h, ahead_m)
     cv2.polylines(img, [line], False, colour, thick + 1, cv2.LINE_AA)
     for q in line[1:]:
         cv2.circle(img, (int(q[0]), int(q[1])), thick + 2, colour, -1, cv2.LINE_AA)
@@ -94,16 +94,17 @@ def _inside(uv: np.ndarray, shape) -> bool:
                        & (uv[..., 1] < shape[0])))
 
 
-def _ahead_padding(frame_w: int, frame_h: int) -> np.ndarray:
+def _ahead_padding(frame_w: int, frame_h: int, ahead_m: float = 0.0) -> np.ndarray:
     """Dark area right of the frame at the frame's scale, ticked every 5 m ahead of the ego."""
     import cv2
 
     pad = np.full((frame_h, frame_w // 2, 3), 45, np.uint8)
     ppm = PX_PER_M * frame_w / IMAGE_WIDTH
-    seen_m = (frame_w / 2) / ppm  # how far ahead the camera sees (15 m at any 4:3 size)
+    # how far ahead the camera sees (15 m at any 4:3 size, plus the camera's offset)
+    seen_m = (frame_w / 2) / ppm + ahead_m
     m = TICK_EVERY_M * np.ceil(seen_m / TICK_EVERY_M + 1e-9)
     while True:
-        u = int(round(frame_w / 2 + m * ppm - frame_w))
+        u = int(round(frame_w / 2 + (m - ahead_m) * ppm - frame_w))
         if u >= pad.shape[1]:
             break
         cv2.line(pad, (u, 0), (u, frame_h), (80, 80, 80), 1)
@@ -115,7 +116,8 @@ def _ahead_padding(frame_w: int, frame_h: int) -> np.ndarray:
 
 
 def compose(frame_bgr: np.ndarray, pred: np.ndarray, truth: np.ndarray | None = None,
-            offsets_s: np.ndarray | None = None, lines: tuple[str, ...] = ()) -> np.ndarray:
+            offsets_s: np.ndarray | None = None, lines: tuple[str, ...] = (),
+            ahead_m: float = 0.0) -> np.ndarray:
     """One picture: the raw BEV frame (BGR, 4:3) padded ahead, with the ego's current box,
     the true future boxes (blue, when known) and the predicted ones (red), and a text panel
     below holding `lines` and the legend. Returns a BGR uint8 image of even width/height
@@ -123,15 +125,17 @@ def compose(frame_bgr: np.ndarray, pred: np.ndarray, truth: np.ndarray | None = 
     import cv2
 
     h, w = frame_bgr.shape[:2]
-    img = np.hstack([frame_bgr, _ahead_padding(w, h)])
+    img = np.hstack([frame_bgr, _ahead_padding(w, h, ahead_m)])
     cv2.line(img, (w, 0), (w, h), (120, 120, 120), 1)
-    cv2.polylines(img, [_pix(box_corners([0.0, 0.0], 0.0), w, h)], True, EGO, 1, cv2.LINE_AA)
+    cv2.polylines(img, [_pix(box_corners([0.0, 0.0], 0.0), w, h, ahead_m)], True, EGO, 1,
+                  cv2.LINE_AA)
     last = f"+{offsets_s[-1]:g} s" if offsets_s is not None else None
     if truth is not None:
-        draw_footprints(img, truth, TRUTH, w, h, None, weight=5)
-    draw_footprints(img, pred, PREDICTED, w, h, last, weight=2)
+        draw_footprints(img, truth, TRUTH, w, h, None, weight=5, ahead_m=ahead_m)
+    draw_footprints(img, pred, PREDICTED, w, h, last, weight=2, ahead_m=ahead_m)
     far = [xy for xy in (pred, truth) if xy is not None
-           and not _inside(ego_to_pixel(np.asarray(xy, np.float64), w, h), img.shape)]
+           and not _inside(ego_to_pixel(np.asarray(xy, np.float64), w, h, ahead_m=ahead_m),
+                           img.shape)]
     if far:  # say so rather than let a path vanish off the edge unnoticed
         cv2.putText(img, "part of a path is outside this picture", (8, 22), _FONT, 0.6,
                     PREDICTED if far[0] is pred else TRUTH, 2, cv2.LINE_AA)

@@ -73,6 +73,7 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
     import cv2
 
     from edgetraj.atomic import atomic_directory, write_json, write_text
+    from edgetraj.camera import recording_camera_ahead_m
     from edgetraj.metrics import summary
     from edgetraj.overlay import compose
     from edgetraj.runtime.predictor import Predictor
@@ -99,6 +100,7 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
     label = f"{Path(_describe(model)).name if p.kind in ('window', 'step') else 'streaming pair'} " \
             f"({p.precision}, {p.kind})"
 
+    ahead_m = recording_camera_ahead_m(rec.root)  # where the camera was, for the drawings
     rows: list[dict] = []
     with atomic_directory(out, overwrite=overwrite) as tmp:
         writer = None
@@ -138,7 +140,7 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
                      (f"ADE {row['ade_m']:.2f} m   FDE {row['fde_m']:.2f} m   " if tr is not None
                       else "no ground truth: the recording ends before this future   ")
                      + label)
-            pic = compose(img, pred, tr, p.offsets_s, lines)
+            pic = compose(img, pred, tr, p.offsets_s, lines, ahead_m=ahead_m)
             if want_png:
                 ok, buf = cv2.imencode(".png", pic)
                 (tmp / "frames").mkdir(exist_ok=True)

@@ -82,7 +82,9 @@ def paths_figure(ds, w, preds: dict[str, np.ndarray], path: Path) -> list[str]:
         frame = ds.frames[w.frame_idx[i, -1]]
         h, wd = frame.shape[:2]
         s = PX_PER_M * wd / 800.0
-        ax.imshow(frame, extent=(-wd / 2 / s, wd / 2 / s, -h / 2 / s, h / 2 / s), alpha=0.85)
+        a = ds.camera_ahead_m  # the frame's centre, metres ahead of the ego
+        ax.imshow(frame, extent=(a - wd / 2 / s, a + wd / 2 / s, -h / 2 / s, h / 2 / s),
+                  alpha=0.85)
         series = {"truth": w.target[i]} | {k: v[i] for k, v in preds.items()}
         for name, p in series.items():
             xy = np.vstack([[0, 0], p])

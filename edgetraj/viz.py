@@ -28,12 +28,12 @@ def canvas_for(frame_rgb: np.ndarray, width: int = 400, extra_ahead: int = 160) 
 
 
 def draw_path(canvas: np.ndarray, xy: np.ndarray, colour, frame_width: int, boxes: bool = False,
-              thickness: int = 2) -> None:
+              thickness: int = 2, ahead_m: float = 0.0) -> None:
     """Ego-frame points (H, 2) in metres onto a canvas made by canvas_for."""
     import cv2
 
     frame_height = frame_width * 3 // 4
-    pts = ego_to_pixel(np.vstack([[0.0, 0.0], xy]), frame_width, frame_height)
+    pts = ego_to_pixel(np.vstack([[0.0, 0.0], xy]), frame_width, frame_height, ahead_m=ahead_m)
     pts = np.round(pts).astype(np.int32)
     cv2.polylines(canvas, [pts], False, colour, thickness, cv2.LINE_AA)
     s = PX_PER_M * frame_width / IMAGE_WIDTH  # px per metre at this width
@@ -58,9 +58,10 @@ def paths_figure(ds, w, pred: np.ndarray, out: Path, baselines: dict | None = No
     for i in pick:
         c = canvas_for(ds.frames[w.frame_idx[i, -1]], width)
         for name, p in (baselines or {}).items():
-            draw_path(c, p[i], COLOURS.get(name, (128, 128, 128)), width, thickness=1)
-        draw_path(c, w.target[i], COLOURS["truth"], width, boxes=True)
-        draw_path(c, pred[i], COLOURS["model"], width, boxes=True)
+            draw_path(c, p[i], COLOURS.get(name, (128, 128, 128)), width, thickness=1,
+                      ahead_m=ds.camera_ahead_m)
+        draw_path(c, w.target[i], COLOURS["truth"], width, boxes=True, ahead_m=ds.camera_ahead_m)
+        draw_path(c, pred[i], COLOURS["model"], width, boxes=True, ahead_m=ds.camera_ahead_m)
         ade = float(np.mean(np.linalg.norm(pred[i] - w.target[i], axis=-1)))
         tags = ",".join(sorted(w.tags[i])) if w.tags[i] else ""
         cv2.putText(c, f"window {i}  ADE {ade:.2f} m {tags}", (6, 18), cv2.FONT_HERSHEY_SIMPLEX,

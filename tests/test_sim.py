@@ -10,6 +10,7 @@ passes `edgetraj inspect`.
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -277,6 +278,8 @@ def test_an_interrupted_run_leaves_nothing(tmp_path):
     (dict(frames=1), "at least 2"),
     (dict(level=3), "unknown level"),
     (dict(network="nowhere"), "unknown network"),
+    (dict(camera_ahead_m=15.0), "camera-ahead"),
+    (dict(camera_ahead_m=-1.0), "camera-ahead"),
 ])
 def test_bad_arguments_are_one_line_errors(tmp_path, kwargs, match):
     with pytest.raises(EdgetrajError, match=match):
@@ -295,6 +298,22 @@ def test_cli_simulate_then_inspect(tmp_path):
     r = CliRunner().invoke(cli, ["simulate", "--out", str(out), "--frames", "12", "--quiet"])
     assert r.exit_code == 2
     assert "not empty" in r.output and "Traceback" not in r.output
+
+
+def test_camera_ahead_changes_the_frames_not_the_drive(tmp_path):
+    simulate(tmp_path / "centred", frames=12, seed=4, image_size=SMALL)
+    r = CliRunner().invoke(cli, ["simulate", "--out", str(tmp_path / "ahead"), "--frames", "12",
+                                 "--seed", "4", "--camera-ahead", "6", "--quiet"])
+    assert r.exit_code == 0, r.output
+    a, b = tmp_path / "centred", tmp_path / "ahead"
+    assert (a / "annotations.tsv").read_bytes() == (b / "annotations.tsv").read_bytes()
+    assert json.loads((a / "simulation.json").read_text())["camera_ahead_m"] == 0.0
+    assert json.loads((b / "simulation.json").read_text())["camera_ahead_m"] == 6.0
+    # the ego (its colour) sits 6 m behind the image centre: 160 px at 800 px wide
+    ego = np.array([200, 90, 20])
+    us = np.nonzero(np.all(np.abs(cv2.imread(str(b / "5.png")).astype(int) - ego) < 8,
+                           axis=2))[1]
+    assert us.mean() == pytest.approx(400 - 6 * 26.67 * 15 / (15 - 1.5), abs=6)
 
 
 def test_frame_interval_sets_the_spacing(tmp_path):

@@ -90,8 +90,10 @@ def ring_map(tmp_path_factory):
     return StaticMap(info.net_file)
 
 
-@pytest.mark.parametrize("heading_deg", [0.0, 37.0, -120.0])
-def test_renderer_maps_the_world_exactly_as_the_camera_model(ring_map, heading_deg):
+@pytest.mark.parametrize("heading_deg, ahead", [(0.0, 0.0), (37.0, 0.0), (-120.0, 0.0),
+                                                (37.0, 8.0)])
+def test_renderer_maps_the_world_exactly_as_the_camera_model(ring_map, heading_deg, ahead):
+    """`ahead` > 0: the camera centred that far ahead of the ego (simulate --camera-ahead)."""
     from edgetraj.sim.bev_renderer import Renderer
 
     st = ring_map
@@ -102,13 +104,13 @@ def test_renderer_maps_the_world_exactly_as_the_camera_model(ring_map, heading_d
     c, s = math.cos(ego[2]), math.sin(ego[2])
     vx, vy = ego[0] + 8 * c - 3.2 * s, ego[1] + 8 * s + 3.2 * c
     frame = _frame(vehicles=[(vx, vy, ego[2], 4.5, 1.8, 1.5, 0, 0, 3)], ego=ego)
-    img = Renderer(st).render(frame)
+    img = Renderer(st, ahead_m=ahead).render(frame)
     # the static ground: the image pixel at (u, v) shows the map where the inverse of
     # camera.ego_to_pixel puts it (bilinear between the 4 map pixels around that point)
     u = rng.integers(0, 800, 2000)
     v = rng.integers(0, 600, 2000)
-    pts = np.stack([(u - 400) / PX_PER_M, (300 - v) / PX_PER_M], axis=1)  # ego frame, m
-    assert np.allclose(ego_to_pixel(pts), np.stack([u, v], axis=1))
+    pts = np.stack([(u - 400) / PX_PER_M + ahead, (300 - v) / PX_PER_M], axis=1)  # ego frame
+    assert np.allclose(ego_to_pixel(pts, ahead_m=ahead), np.stack([u, v], axis=1))
     world = np.stack([ego[0] + c * pts[:, 0] - s * pts[:, 1],
                       ego[1] + s * pts[:, 0] + c * pts[:, 1]], axis=1)
     XY = st.to_px(world)
@@ -116,7 +118,11 @@ def test_renderer_maps_the_world_exactly_as_the_camera_model(ring_map, heading_d
     around = np.stack([st.image[y0 + dy, x0 + dx] for dy in (0, 1) for dx in (0, 1)]).astype(int)
     got = img[v, u].astype(int)
     inside = np.all((got >= around.min(axis=0) - 1) & (got <= around.max(axis=0) + 1), axis=1)
-    keep = (np.hypot(pts[:, 0] - 8, pts[:, 1] - 3.2) > 4) & (np.hypot(*pts.T) > 3.5)
+    # (away from the two cars; the ego's roof, 1.5 m up, is seen ~1 m behind its footprint
+    # when the camera is ahead of it: a pinhole's parallax)
+    ego_seen_x = ahead * (1 - px_per_m_at_height(1.5) / PX_PER_M)
+    keep = (np.hypot(pts[:, 0] - 8, pts[:, 1] - 3.2) > 4) & (np.hypot(pts[:, 0] - ego_seen_x,
+                                                                      pts[:, 1]) > 3.5)
     assert inside[keep].all()
     # and a map a few pixels off would not pass (on the edges of markings and kerbs)
     shifted = np.stack([st.image[y0 + dy, x0 + dx + 2] for dy in (0, 1) for dx in (0, 1)])
@@ -126,9 +132,16 @@ def test_renderer_maps_the_world_exactly_as_the_camera_model(ring_map, heading_d
     mask = np.all(img.astype(int) == (30, 170, 235), axis=2)
     vs, us = np.nonzero(mask)
     assert len(us) > 200
-    cu, cv = ego_to_pixel(np.array([8.0, 3.2]), z_m=1.5)
+    cu, cv = ego_to_pixel(np.array([8.0, 3.2]), z_m=1.5, ahead_m=ahead)
     k = px_per_m_at_height(1.5)
     assert us.min() == pytest.approx(cu - 2.25 * k, abs=2.5)
     assert us.max() == pytest.approx(cu + 2.25 * k, abs=2.5)
     assert vs.min() == pytest.approx(cv - 0.9 * k, abs=2.5)
     assert vs.max() == pytest.approx(cv + 0.9 * k, abs=2.5)
+    # the ego itself: at the centre for the paper's camera, `ahead` m left of it otherwise
+    from edgetraj.sim.bev_renderer import EGO, EGO_HEIGHT_M
+
+    ev, eu = np.nonzero(np.all(img.astype(int) == EGO, axis=2))
+    assert len(eu) > 500
+    assert eu.mean() == pytest.approx(400 - ahead * px_per_m_at_height(EGO_HEIGHT_M), abs=3)
+    assert ev.mean() == pytest.approx(300, abs=3)

@@ -32,14 +32,16 @@ EPOCH = 1_700_000_000.0  # Timestamp of simulation time 0: fixed, so the seed al
 def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int | None = None,
              frame_interval: float = 0.5, network: str = "ring", osm: str | Path | None = None,
              overwrite: bool = False, image_size: tuple[int, int] = (800, 600),
-             sensor_noise: bool = False, workers: int = 3,
+             sensor_noise: bool = False, camera_ahead_m: float = 0.0, workers: int = 3,
              on_frame: Callable[[int, int], None] | None = None) -> dict:
     """Simulate one recording into `out`; returns a summary (also saved as simulation.json,
     without the timings).
 
     `level` is 1 or 2 (levels.LEVELS) or a custom `levels.Level`. `frames` defaults to the
     level's (1000 / 5000). `image_size` other than 800x600 keeps the
-    camera's field of view (for quick tests). `on_frame(done, total)` reports progress.
+    camera's field of view (for quick tests). `camera_ahead_m` moves the camera forward along
+    the ego's axis (0: the paper's camera, centred on the ego; see edgetraj.camera).
+    `on_frame(done, total)` reports progress.
     """
     import importlib.util
 
@@ -67,6 +69,9 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
     w, h = image_size
     if w < 16 or h < 12:
         raise EdgetrajError(f"image size {w}x{h}: too small")
+    if not 0.0 <= camera_ahead_m < 15.0:
+        raise EdgetrajError(f"--camera-ahead {camera_ahead_m}: must be in [0, 15) m (the ego "
+                            "must stay in the frame)")
     if osm is not None and network != "ring":
         raise EdgetrajError("--network and --osm: give one of them, not both")
     t_start = time.perf_counter()
@@ -96,7 +101,7 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
         except BaseException:
             run.close()
             raise
-        renderer = bev_renderer.Renderer(static, (w, h))
+        renderer = bev_renderer.Renderer(static, (w, h), ahead_m=camera_ahead_m)
         timings["static_map_s"] = time.perf_counter() - t0
 
         png_params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER,
@@ -152,7 +157,8 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
         summary = {
             "level": lvl.level, "seed": seed, "frames": n_frames, "frame_interval_s": frame_interval,
             "network": info.name, "osm": str(osm) if osm is not None else None,
-            "image_size": [w, h], "sensor_noise": bool(sensor_noise),
+            "image_size": [w, h], "camera_ahead_m": float(camera_ahead_m),
+            "sensor_noise": bool(sensor_noise),
             "traffic": {k: v for k, v in run.summary.items() if k != "pass_events"},
             "tags": {t: tag_counts.get(t, 0) for t in sorted(tag_counts)},
         }

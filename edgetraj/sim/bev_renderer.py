@@ -196,10 +196,12 @@ class StaticMap:
 class Renderer:
     """Draws frames for one static map at `size` (w, h); same field of view at any size."""
 
-    def __init__(self, static: StaticMap, size: tuple[int, int] = (IMAGE_WIDTH, IMAGE_HEIGHT)):
+    def __init__(self, static: StaticMap, size: tuple[int, int] = (IMAGE_WIDTH, IMAGE_HEIGHT),
+                 ahead_m: float = 0.0):
         self.static = static
         self.w, self.h = size
         self.k = self.w / IMAGE_WIDTH
+        self.ahead = float(ahead_m)  # camera centre this far ahead of the ego (camera.py)
 
     def render(self, frame) -> np.ndarray:
         st = self.static
@@ -207,7 +209,8 @@ class Renderer:
         c, s = math.cos(th), math.sin(th)
         sc, sm = PX_PER_M * self.k, st.scale
         M = np.array([
-            [sc * c / sm, -sc * s / sm, self.w / 2 + sc * c * (st.x0 - ex) + sc * s * (st.y1 - ey)],
+            [sc * c / sm, -sc * s / sm,
+             self.w / 2 - sc * self.ahead + sc * c * (st.x0 - ex) + sc * s * (st.y1 - ey)],
             [sc * s / sm, sc * c / sm, self.h / 2 + sc * s * (st.x0 - ex) - sc * c * (st.y1 - ey)],
         ])
         img = cv2.warpAffine(st.image, M, (self.w, self.h), flags=cv2.INTER_LINEAR,
@@ -237,7 +240,7 @@ class Renderer:
         sc = px_per_m_at_height(z) * self.k
         ec, es = math.cos(ego[2]), math.sin(ego[2])
         dx, dy = cx - ego[0], cy - ego[1]
-        u0 = self.w / 2 + (ec * dx + es * dy) * sc
+        u0 = self.w / 2 + (ec * dx + es * dy - self.ahead) * sc
         v0 = self.h / 2 - (-es * dx + ec * dy) * sc
         c, s = math.cos(h - ego[2]), math.sin(h - ego[2])
         return np.array([[round((u0 + (c * lx - s * ly) * sc) * _F),
@@ -279,7 +282,8 @@ class Renderer:
         sc = px_per_m_at_height(PERSON_HEIGHT_M) * self.k
         ec, es = math.cos(ego[2]), math.sin(ego[2])
         dx, dy = row[0] - ego[0], row[1] - ego[1]
-        p = (self.w / 2 + (ec * dx + es * dy) * sc, self.h / 2 - (-es * dx + ec * dy) * sc)
+        p = (self.w / 2 + (ec * dx + es * dy - self.ahead) * sc,
+             self.h / 2 - (-es * dx + ec * dy) * sc)
         r = PERSON_RADIUS_M * sc
         if not (-r < p[0] < self.w + r and -r < p[1] < self.h + r):
             return
