@@ -364,11 +364,14 @@ def _versions() -> dict:
 def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samples: int = 128,
                calibration: str = "minmax", per_channel: bool = True,
                max_ade_increase: float = 0.02, streaming: bool = True, *, lstm: str = "dynamic",
-               fc: str = "dynamic", threads: int = 2, log=None) -> dict:
+               fc: str = "dynamic", threads: int = 2, gemm_convs: bool = False,
+               log=None) -> dict:
     """Export a run folder; returns the content of export.json.
 
     The accuracy gate never raises: a failing INT8 model is written and marked
     `"status": "failed"` in export.json (the CLI exits 1 on it; the user decides).
+    `gemm_convs` opts into the AMX-INT8 conv rewrite (`quantize.gemm_path_convs`): faster
+    for a runtime on one thread, slower on two with spinning off (docs/export.md).
     """
     import onnx
     import torch
@@ -498,7 +501,7 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
         # -- INT8: static QDQ calibrated on training-split windows
         if int8:
             cpu = quantize.cpu_info()
-            types = quantize.choose_types(cpu)
+            types = quantize.choose_types(cpu, gemm_convs)
             cidx = np.sort(rng.choice(len(train_w), size=min(calib_samples, len(train_w)),
                                       replace=False))
             cal = _inputs(ds, train_w, cidx, odo)

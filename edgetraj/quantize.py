@@ -80,8 +80,9 @@ def cpu_info(path: str = "/proc/cpuinfo") -> dict:
             "all_flags": " ".join(sorted(flags))}
 
 
-def choose_types(cpu: dict) -> dict:
-    """Activation / weight types and reduce_range from the CPU's flags."""
+def choose_types(cpu: dict, gemm_convs: bool = False) -> dict:
+    """Activation / weight types and reduce_range from the CPU's flags; `gemm_convs` asks for
+    the AMX-INT8 conv rewrite (`gemm_path_convs`), applied only where the CPU has AMX-INT8."""
     flags = set(cpu["flags"])
     x86 = cpu["machine"].lower() in ("x86_64", "amd64", "i686", "x86")
     if x86:
@@ -94,14 +95,20 @@ def choose_types(cpu: dict) -> dict:
     else:
         reduce_range = False
         why = "non-x86: U8S8 without reduce_range (ARM dot-product kernels do not saturate)"
-    gemm_convs = x86 and "amx_int8" in flags
+    amx = x86 and "amx_int8" in flags
+    if gemm_convs and amx:
+        gemm_why = (f"asked for, AMX-INT8 present: convs with K >= {GEMM_CONV_MIN_K} take ORT's "
+                    "im2col + QGEMM path (weight zero point -1, exact; see "
+                    "quantize.gemm_path_convs)")
+    elif gemm_convs:
+        gemm_why = "asked for, but no AMX-INT8: every conv on ORT's symmetric-weight VNNI kernel"
+    else:
+        gemm_why = ("not asked for (the default): every conv on ORT's symmetric-weight VNNI "
+                    "kernel; the AMX-INT8 QGEMM path is faster on one thread but slower with "
+                    "2 threads and spinning off, the deployed setting (docs/export.md)")
     return {"activation_type": "uint8", "weight_type": "int8", "reduce_range": reduce_range,
             "why": why + "; U8 activations because S8 activations were 6-12x slower in ORT",
-            "gemm_convs": gemm_convs,
-            "gemm_convs_why": (f"AMX-INT8 present: convs with K >= {GEMM_CONV_MIN_K} take ORT's "
-                               "im2col + QGEMM path (weight zero point -1, exact; see "
-                               "quantize.gemm_path_convs)") if gemm_convs else
-                              "no AMX-INT8: every conv on ORT's symmetric-weight VNNI kernel"}
+            "gemm_convs": gemm_convs and amx, "gemm_convs_why": gemm_why}
 
 
 class ArrayReader:

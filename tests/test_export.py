@@ -73,8 +73,18 @@ def test_all_files_and_report(exported_dir):
     assert og["all_convs_int8"] and og["generic_int8_ops"] == []
     assert "LSTM" not in r["files"]["step.fp32.onnx"]["nodes"]
     assert og["nodes"]["com.microsoft.DynamicQuantizeMatMul"] == 2 + 2 + 2  # enc, cells, head
-    # AMX-INT8 here: the two convs with K >= 512 take ORT's QGEMM path (zero point -1)
-    assert r["quantization"]["gemm_path_convs"]["applied"] is ("amx_int8" in r["cpu"]["flags"])
+    # the AMX-INT8 conv rewrite is opt-in: by default every conv keeps zero point 0 weights
+    assert r["quantization"]["gemm_path_convs"]["applied"] is False
+    import onnx
+    from onnx import numpy_helper
+
+    for m in ("model", "step"):
+        g = onnx.load(str(exported_dir / f"{m}.int8.onnx")).graph
+        inits = {t.name: numpy_helper.to_array(t) for t in g.initializer}
+        conv_w = {n.input[1] for n in g.node if n.op_type == "Conv"}
+        zps = [inits[n.input[2]] for n in g.node if n.op_type == "DequantizeLinear"
+               and n.output[0] in conv_w]
+        assert len(zps) == 5 and all(not z.any() for z in zps)
     assert r["accuracy"]["int8_step"]["windows"] == r["accuracy"]["windows"]
 
 
@@ -358,6 +368,11 @@ def test_types_follow_cpu_flags_and_reduce_range_applies(exported_dir, trained_r
     old = quantize.choose_types({"machine": "x86_64", "flags": ["avx2"]})
     assert (vnni["activation_type"], vnni["weight_type"]) == ("uint8", "int8")
     assert vnni["reduce_range"] is False and old["reduce_range"] is True
+    amx = {"machine": "x86_64", "flags": ["avx2", "avx512_vnni", "amx_int8"]}
+    assert quantize.choose_types(amx)["gemm_convs"] is False  # opt-in only
+    assert quantize.choose_types(amx, gemm_convs=True)["gemm_convs"] is True
+    no_amx = {"machine": "x86_64", "flags": ["avx2", "avx512_vnni"]}
+    assert quantize.choose_types(no_amx, gemm_convs=True)["gemm_convs"] is False
     # the no-VNNI recipe really produces 7-bit weights
     _, _, ds, w = _test_windows(trained_run)
     frames = ds.frames[w.frame_idx[:4].ravel()]
