@@ -50,6 +50,7 @@ GOALS = [
 # evicts the others' weights from the caches, which costs the batch-1 step model most),
 # repeated --repeats times with ORT spinning off and on, for the spread.
 PAIR_GOALS = [
+    ("INT8 window p50 <= 0.4x ORT FP32 p50", "fp32", 0.4),
     ("streaming INT8 step p50 <= 0.25x INT8 window p50", "step", 0.25),
     ("INT8 window p50 <= 0.9x OpenVINO (default precision) on the FP32 model", "openvino", 0.9),
 ]
@@ -153,12 +154,17 @@ def pair_goal_passes(e: Path, rec: Path, threads: int, warmup: int, runs: int,
             for k in range(repeats):
                 print(f"run_latency: {what} pass, spinning {'on' if spin else 'off'}, "
                       f"{k + 1}/{repeats}", file=sys.stderr, flush=True)
-                if what == "step":
-                    r = run_bench([e / "model.int8.onnx", e / "step.int8.onnx"], threads=threads,
+                if what in ("step", "fp32"):
+                    other_file = "step.int8.onnx" if what == "step" else "model.fp32.onnx"
+                    r = run_bench([e / "model.int8.onnx", e / other_file], threads=threads,
                                   warmup=warmup, runs=runs, data=rec, spinning=spin)
                     win, other = r["models"]
-                    value, per_round = other["p50_ms"] / win["p50_ms"], \
-                        other["ratio_per_round_median"]
+                    if what == "step":
+                        value, per_round = other["p50_ms"] / win["p50_ms"], \
+                            other["ratio_per_round_median"]
+                    else:
+                        value, per_round = win["p50_ms"] / other["p50_ms"], \
+                            1.0 / other["ratio_per_round_median"]
                 else:
                     r = run_bench([e / "model.int8.onnx"], threads=threads, warmup=warmup,
                                   runs=runs, data=rec, spinning=spin,
@@ -252,8 +258,9 @@ def markdown(report: dict) -> str:
                      f"{fmt(g.get('spinning_on_value'))} | {g['limit']} | {yes(g['met'])} / "
                      f"{yes(g.get('spinning_on_met'))} |")
     lines += ["", "### The pair goals, each pair of models alone, repeated", "",
-              "Each pass interleaves only the two models of the goal (INT8 window and step "
-              "model; ORT INT8 window and OpenVINO on the FP32 file), round by round, with "
+              "Each pass interleaves only the two models of the goal (INT8 and FP32 window; "
+              "INT8 window and step model; ORT INT8 window and OpenVINO on the FP32 file), "
+              "round by round, with "
               "ORT thread spinning off and on; every pass is one repeat. 'p50 ratio' is "
               "numerator p50 / denominator p50 of that pass.", ""]
     lines += pair_goal_lines(report.get("pair_goals", []))
