@@ -106,6 +106,7 @@ def _wrappers(net, cfg):
 
     # The exported models output metres: the de-normalisation goes into the last layer.
     net.fold_denormalisation_()
+    _short_prior_(net.temporal)
 
     class Temporal(nn.Module):
         def __init__(self):
@@ -126,6 +127,53 @@ def _wrappers(net, cfg):
 
     temporal = Temporal().eval()
     return Window(temporal).eval(), encoder, temporal, _step_module(encoder, net.temporal, n)
+
+
+# Below this |yaw rate| (rad/s) the prior divides by this value instead (x = v t exactly in
+# float32, y ~ 0): only an exact 0 is singular, and odometry never holds values this small.
+PRIOR_TINY_YAW_RATE = 1e-12
+
+
+def _short_prior_(temporal) -> None:
+    """Give the (copied) TemporalHead an `output` with the same CTRV prior and standstill
+    switch in 14 ONNX ops instead of ~36.
+
+    Each of those ops works on a (batch, 2H) tensor, so each costs only ORT's per-op
+    overhead, the same absolute time in the FP32 and the INT8 model (cutting them all off
+    took the INT8 window 0.681 -> 0.617 ms, FP32 1.681 -> 1.651 ms). The same functions,
+    rewritten: with a = w t, x = v t sin(a)/a = v sin(w t)/w and y = v t (1 - cos a)/a =
+    v 2 sin^2(w t/2)/w, so one Sin over the interleaved angles [w t1, w t1/2, w t2, ...] and
+    one Pow with exponents [1, 2, 1, 2, ...] give x1, y1, x2, ... up to the factor
+    v/w (and 2 for y, folded into a constant with prior_scale); the small-angle series of
+    `kinematic_prior` is not needed (sin and the division are accurate in float32 down to
+    the tiniest rates; only w = 0 is replaced, by PRIOR_TINY_YAW_RATE). The standstill
+    switch `moving * y + (moving - 1) * mean_scaled` is `where(moving, y, -mean_scaled)`.
+    Parity against the unchanged torch model is checked like every other rewrite.
+    """
+    import types
+
+    import torch
+
+    if temporal.prior == "none":
+        return
+    t = temporal.offsets
+    angles = torch.stack([t, t / 2], -1).flatten()  # x1, y1, x2, y2, ...
+    powers = torch.tensor([1.0, 2.0]).repeat(len(t))
+    scale = torch.tensor([1.0, 2.0]).repeat(len(t)) * temporal.prior_scale
+    tiny = torch.tensor(PRIOR_TINY_YAW_RATE)
+    standstill = temporal.standstill_speed
+
+    def output(self, hidden, odometry):
+        y = self.head(hidden)
+        last = odometry[:, -1]
+        v, w = last[:, 0:1], last[:, 1:2]
+        w = torch.where(w.abs() < tiny, tiny, w)
+        prior = torch.pow(torch.sin(w * angles), powers) * (v / w) * scale
+        if standstill > 0:
+            y = torch.where(v >= standstill, y, -self.mean_scaled)
+        return y + prior
+
+    temporal.output = types.MethodType(output, temporal)
 
 
 # The step model's recurrent gemms are named after this module attribute: quantize.py keeps

@@ -343,7 +343,8 @@ def test_kinematic_prior_models_export_with_parity(synthetic_recording, tmp_path
     assert r["parity"]["torch_vs_fp32_batch3_max_abs_m"] < 1e-4
     assert r["parity"]["streaming_vs_window_fp32_max_abs_m"] < 1e-5
     assert r["parity"]["step_vs_window_fp32_max_abs_m"] < 1e-5
-    assert r["files"]["model.fp32.onnx"]["nodes"]["Sin"] == 1
+    nodes = r["files"]["model.fp32.onnx"]["nodes"]
+    assert nodes["Sin"] == 1 and nodes["Pow"] == 1 and "Cos" not in nodes  # export._short_prior_
     if standstill != "0":  # the gate is in the graph: a standing car gets exactly no motion
         import numpy as np
 
@@ -456,3 +457,45 @@ def test_budget_counts_the_step_model_as_one_streaming_frame(exported_dir):
     tmp = count_model(exported_dir / "temporal.int8.onnx")
     assert step.total_macs == enc.total_macs + tmp.total_macs
     assert step.macs_by_precision["int8"] >= enc.macs_by_precision["int8"]  # cells int8 too
+
+
+@pytest.mark.parametrize("standstill", [0.0, 0.5])
+def test_short_prior_matches_the_model(standstill):
+    """export._short_prior_ rewrites TemporalHead.output (CTRV prior + standstill switch) in
+    fewer ops: the model's values on a grid of speeds and yaw rates, straight driving
+    (w = 0), tiny and small rates (the model's series branch) included. Checked against the
+    model evaluated in float64: in float32 the model's (1 - cos a) / a loses digits just
+    above its series threshold (up to ~1.3 mm at 30 m/s), the rewrite's 2 sin^2(a/2) / a
+    does not."""
+    import copy
+
+    import torch
+
+    from edgetraj.config import Config
+    from edgetraj.export import _short_prior_
+    from edgetraj.model import TemporalHead
+
+    cfg = Config()
+    cfg.model.odometry, cfg.model.prior, cfg.model.standstill_speed = True, "ctrv", standstill
+    torch.manual_seed(0)
+    head = TemporalHead(cfg.model, 16, cfg.data.horizon, cfg.data.dt).eval()
+    with torch.no_grad():
+        head.prior_scale.uniform_(0.5, 2.0)
+        if standstill:
+            head.mean_scaled.uniform_(-1.0, 1.0)
+    short = copy.deepcopy(head)
+    _short_prior_(short)
+    v = torch.tensor([0.0, 0.05, 0.5, 3.0, 12.0, 30.0])
+    w = torch.tensor([0.0, 1e-13, -1e-9, 1e-6, -2e-4, 9e-4, 1e-3, 0.05, -0.3, 1.5])
+    vv, ww = torch.meshgrid(v, w, indexing="ij")
+    odo = torch.zeros(vv.numel(), 5, 2)
+    odo[:, -1, 0], odo[:, -1, 1] = vv.flatten(), ww.flatten()
+    odo[:, :-1] = torch.randn(vv.numel(), 4, 2)  # only the last sample counts
+    hidden = torch.randn(vv.numel(), head.lstm.hidden_size)
+    with torch.no_grad():
+        want, got = head.output(hidden, odo), short.output(hidden, odo)
+        exact = copy.deepcopy(head).double().output(hidden.double(), odo.double())
+    assert torch.isfinite(got).all()
+    torch.testing.assert_close(got.double(), exact, atol=2e-5, rtol=1e-6)
+    torch.testing.assert_close(want, got, atol=2e-3, rtol=0)  # the model's own float32 error
+    assert not torch.equal(short.output(hidden, odo * 1.1), got)  # it does read the odometry
