@@ -110,11 +110,15 @@ def _aggregate(runs: list[dict]) -> dict:
     agg = {"seeds": len(runs), "parameters": runs[0].get("parameters"),
            # per seed too: with a few seeds, the spread says more than mean +- std
            "per_seed": [{"ade_m": r["ade_m"], "fde_m": r["fde_m"],
-                         "missed_stop_rate": r["stops"]["missed_stop_rate"]} for r in runs]}
+                         "missed_stop_rate": r["stops"]["missed_stop_rate"],
+                         "stopping_ade_m": r["stops"]["ade_m"]} for r in runs]}
     for k in METRIC_KEYS:
         agg[k], agg[k + "_std"] = _mean_std([r[k] for r in runs])
     for k in ("missed_stop_rate", "stop_position_error_m"):
         agg[k], agg[k + "_std"] = _mean_std([r["stops"][k] for r in runs])
+    # ADE over the windows in which the ego comes to a stop (the second target)
+    agg["stopping_ade_m"], agg["stopping_ade_m_std"] = _mean_std([r["stops"]["ade_m"]
+                                                                  for r in runs])
     if "int8" in runs[0]:
         agg["int8_ade_m"], agg["int8_ade_m_std"] = _mean_std([r["int8"]["ade_m"] for r in runs])
         agg["window_macs"] = runs[0]["int8"].get("window_macs")
@@ -131,7 +135,7 @@ def format_markdown(r: dict) -> str:
     lines = [f"Seeds per variant: {r['seeds']}; wall time {r['wall_time_s'] / 60:.1f} min; "
              f"overrides: {' '.join(r['overrides']) or 'none'}.", ""]
     head = ("| level | model | ARMSE m | AMAPE % | AED m | ADE m | FDE m | missed stops | "
-            "INT8 ADE m | params | MACs/window |")
+            "stopping ADE m | INT8 ADE m | params | MACs/window |")
     for level, lv in r["levels"].items():
         lines += [f"### {level} ({lv['test_windows']} test windows)", "", head,
                   "|" + "---|" * (head.count("|") - 1)]
@@ -144,11 +148,13 @@ def format_markdown(r: dict) -> str:
                 f"{_fmt(a['aed'], a['aed_std'])} | {_fmt(a['ade_m'], a['ade_m_std'])} | "
                 f"{_fmt(a['fde_m'], a['fde_m_std'])} | "
                 f"{_fmt(a['missed_stop_rate'], a['missed_stop_rate_std'], 2)} | "
+                f"{_fmt(a.get('stopping_ade_m'), a.get('stopping_ade_m_std'))} | "
                 f"{_fmt(a.get('int8_ade_m'), a.get('int8_ade_m_std'))} | {params} | {macs} |")
         for name, b in lv["baselines"].items():
             lines.append(f"| {level} | {name} | {b['armse']:.3f} | {b['amape']:.1f} | "
                          f"{b['aed']:.3f} | {b['ade_m']:.3f} | {b['fde_m']:.3f} | "
-                         f"{_fmt(b['stops']['missed_stop_rate'], 0, 2)} | | | |")
+                         f"{_fmt(b['stops']['missed_stop_rate'], 0, 2)} | "
+                         f"{_fmt(b['stops']['ade_m'], 0)} | | | |")
         lines.append("")
     return "\n".join(lines)
 

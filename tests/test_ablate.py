@@ -23,6 +23,11 @@ def test_ablation_table_and_json(synthetic_recording, tmp_path):
     assert set(lv["baselines"]) == {"constant_velocity", "constant_turn_rate", "constant_turn_rate_odometry"}
     md = (out / "ablation.md").read_text()
     assert "CNN-LSTM, 2 LSTM layers" in md and "constant_velocity" in md
+    # the stopping windows' ADE, per seed and aggregated (None only if the split has no stop)
+    stop = [x["stopping_ade_m"] for x in v["per_seed"]]
+    if stop[0] is not None:
+        assert abs(sum(stop) / 2 - v["stopping_ade_m"]) < 1e-9
+    assert "stopping ADE m" in md
     assert (out / "ablation.png").read_bytes()[:4] == b"\x89PNG"
     # the four runs exist, each a complete run folder
     assert len(list((out / "runs").glob("*/model.safetensors"))) == 4
