@@ -165,16 +165,19 @@ def budget_cmd(model, device, fps, batch, dims, as_json, per_layer, streaming, a
               show_default=True, help="INT8 models: DynamicQuantizeLSTM or keep the LSTM FP32.")
 @click.option("--fc", type=click.Choice(["dynamic", "static"]), default="dynamic",
               show_default=True, help="INT8 models: fully connected layers dynamic or static.")
+@click.option("--gemm-convs/--no-gemm-convs", default=False, show_default=True,
+              help="INT8 models: AMX-INT8 conv path (faster under load or on 1 thread; "
+                   "slower on a quiet machine at 2 threads, docs/export.md).")
 @click.option("--json", "as_json", is_flag=True)
 def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
-           max_ade_increase, streaming, lstm, fc, as_json):
+           max_ade_increase, streaming, lstm, fc, gemm_convs, as_json):
     """ONNX export (FP32, optional INT8) with parity checks and the INT8 accuracy gate."""
     from edgetraj.export import export_run, format_report
 
     r = export_run(run, out, int8=int8, calib_data=calib_data, calib_samples=calib_samples,
                    calibration=calibration, per_channel=per_channel,
                    max_ade_increase=max_ade_increase, streaming=streaming, lstm=lstm, fc=fc,
-                   log=lambda m: click.echo(m, err=True))
+                   gemm_convs=gemm_convs, log=lambda m: click.echo(m, err=True))
     click.echo(json.dumps(r, indent=2) if as_json else format_report(r))
     if r["status"] != "ok":
         raise EdgetrajError(f"{out}/export.json: {r['failure']} (files kept, marked failed)",

@@ -209,7 +209,8 @@ def _cli(*args):
 def test_gate_fails_keeps_files_and_exits_1(trained_run, tmp_path):
     out = tmp_path / "exp"
     res = _cli("export", "--run", str(trained_run), "--out", str(out), "--int8",
-               "--no-streaming", "--calib-samples", "8", "--max-ade-increase", "-1", "--json")
+               "--no-streaming", "--calib-samples", "8", "--max-ade-increase", "-1",
+               "--gemm-convs", "--json")
     assert res.exit_code == 1, res.output
     # stdout is the report as JSON (nothing else on it); the verdict line is on stderr
     assert json.loads(res.stdout)["status"] == "failed"
@@ -218,6 +219,10 @@ def test_gate_fails_keeps_files_and_exits_1(trained_run, tmp_path):
     r = json.loads((out / "export.json").read_text())
     assert r["status"] == "failed" and not r["accuracy"]["passed"]
     assert r["accuracy"]["max_ade_increase_rel"] == -1
+    from edgetraj import quantize  # --gemm-convs reaches the recipe (applied where AMX is)
+
+    want = quantize.choose_types(quantize.cpu_info(), gemm_convs=True)["gemm_convs"]
+    assert r["quantization"]["gemm_path_convs"]["applied"] is want
     assert r["accuracy"]["int8"]["ade_m"] > 0 and r["accuracy"]["fp32"]["ade_m"] > 0
     assert (out / "model.int8.onnx").is_file() and (out / "model.fp32.onnx").is_file()
     assert not (out / "encoder.fp32.onnx").exists()
