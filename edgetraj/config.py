@@ -83,6 +83,10 @@ class TrainConfig:
     # With the kinematic prior the loss is dominated by the few braking windows and picks
     # checkpoints that are worse on average ADE (docs/results.md).
     select: str = "val_loss"
+    # Loss weight of the training windows in which the ego comes to a stop within the horizon
+    # (safety.stopping_windows; ~2 % of Level 2's windows), relative to 1 for the others: the
+    # plain MSE barely sees the stops that the missed-stop rate is about. 1 = the plain MSE.
+    stop_weight: float = 1.0
     seed: int = 0
     threads: int = 2
     # Small random shifts of the whole window's frames (pixels at model resolution); helps
@@ -201,6 +205,7 @@ def validate(cfg: Config) -> None:
         (m.standstill_speed >= 0 and (m.standstill_speed == 0 or m.prior != "none"),
          "model.standstill_speed needs model.prior = ctrv (and must be >= 0)"),
         (t.select in ("val_loss", "val_ade"), "train.select must be val_loss or val_ade"),
+        (t.stop_weight > 0, "train.stop_weight must be > 0"),
         (t.lr_schedule in ("constant", "cosine"), "train.lr_schedule must be constant or cosine"),
         (t.optimizer in ("adam", "nadam"), "train.optimizer must be adam or nadam"),
         (t.batch_size >= 1 and t.epochs >= 1, "train.batch_size and train.epochs must be >= 1"),

@@ -27,6 +27,7 @@ from edgetraj.config import Config, config_from_json, save_config
 from edgetraj.dataset import Dataset, load_dataset
 from edgetraj.errors import EdgetrajError
 from edgetraj.model import TrajectoryNet, build_model, count_parameters
+from edgetraj.safety import stopping_windows
 from edgetraj.windows import Windows
 
 METRICS_FIELDS = ("epoch", "train_loss", "val_loss", "val_ade_m", "lr", "seconds")
@@ -170,6 +171,8 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
     for _ in range(start_epoch - 1):  # keep the shuffle stream identical across a resume
         _epoch_batches(tr, cfg, rng)
     loss_fn = torch.nn.MSELoss()
+    # per-window loss weights (all 1 unless train.stop_weight says otherwise)
+    weights = np.where(stopping_windows(tr)[0], cfg.train.stop_weight, 1.0).astype(np.float32)
     epochs = range(start_epoch, cfg.train.epochs + 1)
     bar = None
     if progress:
@@ -190,7 +193,12 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
             frames, index, odo, target = batch_tensors(ds, tr, idx, cfg.train.augment_shift_px,
                                                        rng)
             target_n = (target - model.target_mean) / model.target_std
-            loss = loss_fn(model.forward_shared(frames, index, odo), target_n)
+            out_n = model.forward_shared(frames, index, odo)
+            if cfg.train.stop_weight == 1.0:
+                loss = loss_fn(out_n, target_n)
+            else:  # the weighted mean of the per-window MSEs
+                wb = torch.from_numpy(weights[idx])
+                loss = (((out_n - target_n) ** 2).mean(dim=1) * wb).sum() / wb.sum()
             opt.zero_grad()
             loss.backward()
             opt.step()

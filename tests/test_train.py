@@ -317,3 +317,29 @@ def test_standstill_gate_needs_the_prior():
 
     with pytest.raises(EdgetrajError, match="standstill_speed needs model.prior"):
         tiny_config("model.standstill_speed=0.1")
+
+
+def test_stop_weight_weighs_the_stopping_windows(synthetic_recording, tmp_path):
+    """train.stop_weight: the stopping windows of the train split count more in the loss (the
+    synthetic drive has a stop); 1 is exactly the plain MSE run."""
+    from conftest import tiny_config
+
+    from edgetraj.config import DataConfig
+    from edgetraj.dataset import load_dataset
+    from edgetraj.errors import EdgetrajError
+    from edgetraj.safety import stopping_windows
+    from edgetraj.train import train
+
+    tr = load_dataset([synthetic_recording], DataConfig(), with_frames=False).split("train")
+    assert 0 < stopping_windows(tr)[0].sum() < len(tr)  # something to weigh, not everything
+    runs = {}
+    for name, extra in (("plain", ()), ("one", ("train.stop_weight=1",)),
+                        ("heavy", ("train.stop_weight=20",))):
+        runs[name] = tmp_path / name
+        train([synthetic_recording], runs[name], tiny_config("train.epochs=1", *extra),
+              progress=False, log=lambda m: None)
+    loss = {k: float(_metrics(p)[0]["train_loss"]) for k, p in runs.items()}
+    assert loss["one"] == pytest.approx(loss["plain"], rel=1e-6)
+    assert abs(loss["heavy"] - loss["plain"]) > 1e-3 * loss["plain"]
+    with pytest.raises(EdgetrajError, match="stop_weight must be > 0"):
+        tiny_config("train.stop_weight=0")
