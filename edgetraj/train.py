@@ -173,6 +173,7 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
     loss_fn = torch.nn.MSELoss()
     # per-window loss weights (all 1 unless train.stop_weight says otherwise)
     weights = np.where(stopping_windows(tr)[0], cfg.train.stop_weight, 1.0).astype(np.float32)
+    val_weights = np.where(stopping_windows(va)[0], cfg.train.stop_weight, 1.0)
     epochs = range(start_epoch, cfg.train.epochs + 1)
     bar = None
     if progress:
@@ -207,7 +208,10 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
         train_loss = total / max(count, 1)
         val_pred = predict(model, ds, va)
         std = model.target_std.numpy().reshape(-1, 2)
-        val_loss = float(np.mean(((val_pred - va.target) / std) ** 2))
+        # the training objective on the val split (weighted alike, so that selection and
+        # early stopping judge what the training optimises)
+        val_err = np.mean(((val_pred - va.target) / std) ** 2, axis=(1, 2))
+        val_loss = float(np.sum(val_err * val_weights) / np.sum(val_weights))
         val_ade = float(np.mean(np.linalg.norm(val_pred - va.target, axis=-1)))
         row = {"epoch": epoch, "train_loss": f"{train_loss:.6f}", "val_loss": f"{val_loss:.6f}",
                "val_ade_m": f"{val_ade:.4f}", "lr": f"{lr:.3g}",
