@@ -23,11 +23,9 @@ def test_ablation_table_and_json(synthetic_recording, tmp_path):
     assert set(lv["baselines"]) == {"constant_velocity", "constant_turn_rate", "constant_turn_rate_odometry"}
     md = (out / "ablation.md").read_text()
     assert "CNN-LSTM, 2 LSTM layers" in md and "constant_velocity" in md
-    # the stopping windows' ADE, per seed and aggregated (None only if the split has no stop)
-    stop = [x["stopping_ade_m"] for x in v["per_seed"]]
-    if stop[0] is not None:
-        assert abs(sum(stop) / 2 - v["stopping_ade_m"]) < 1e-9
-    assert "stopping ADE m" in md
+    # the synthetic test split holds no stop: the stopping-window ADE is n/a, not 0
+    assert [x["stopping_ade_m"] for x in v["per_seed"]] == [None, None]
+    assert v["stopping_ade_m"] is None and "stopping ADE m" in md
     assert (out / "ablation.png").read_bytes()[:4] == b"\x89PNG"
     # the four runs exist, each a complete run folder
     assert len(list((out / "runs").glob("*/model.safetensors"))) == 4
@@ -50,3 +48,19 @@ def test_ablation_int8_column(trained_run, synthetic_recording, tmp_path):
     assert v["int8_ade_m"] is not None and v["int8_ade_m"] > 0
     assert v["window_macs"] > 0
     assert "INT8 ADE m" in (tmp_path / "abl" / "ablation.md").read_text()
+
+
+def test_aggregate_averages_the_stopping_windows_ade_over_seeds():
+    from edgetraj.ablate import _aggregate
+
+    def run(ade, stop_ade, missed):
+        return {"armse": ade, "amape": 1.0, "aed": ade, "ade_m": ade, "fde_m": 2 * ade,
+                "stops": {"missed_stop_rate": missed, "stop_position_error_m": 3.0,
+                          "ade_m": stop_ade}}
+
+    a = _aggregate([run(0.4, 1.0, 0.5), run(0.6, 2.0, 0.25)])
+    assert a["stopping_ade_m"] == 1.5 and a["stopping_ade_m_std"] == 0.5
+    assert [x["stopping_ade_m"] for x in a["per_seed"]] == [1.0, 2.0]
+    assert a["missed_stop_rate"] == 0.375
+    # a seed whose split has no stop does not count as 0
+    assert _aggregate([run(0.4, None, None), run(0.6, 2.0, 0.5)])["stopping_ade_m"] == 2.0
