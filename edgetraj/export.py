@@ -455,6 +455,11 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
     _check_frame_size(paths)
     say(f"loading frames of {len(paths)} recording(s)")
     ds = load_dataset(paths, d)
+    # the camera the model learnt from; calibration and the accuracy check need its frames
+    camera = float((run_meta.get("sources") or [{}])[0].get("camera_ahead_m", 0.0))
+    if abs(ds.camera_ahead_m - camera) > 1e-9:
+        raise EdgetrajError(f"{paths[0]}: frames from a camera {ds.camera_ahead_m:g} m ahead, "
+                            f"but the run was trained on a camera {camera:g} m ahead")
     train_w, test_w = ds.split("train"), ds.split("test")
     if len(train_w) < 1:
         raise EdgetrajError(f"{paths[0]}: no training-split windows to calibrate on")
@@ -485,7 +490,7 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
             path = work / name
             model = model if model is not None else onnx.load(str(path))
             set_metadata(model, build_metadata(cfg_dict, kind, precision, feat_size,
-                                               __version__, RGB_MEAN, RGB_STD))
+                                               __version__, RGB_MEAN, RGB_STD, camera))
             onnx.save(model, str(path))
             onnx.checker.check_model(str(path), full_check=True)
             files[name] = {"kind": kind, "precision": precision, "bytes": path.stat().st_size,

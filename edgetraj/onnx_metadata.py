@@ -2,7 +2,8 @@
 
 Every file `edgetraj export` writes carries `metadata_props` (string key -> string value):
 input layout and size, normalisation, n_past, horizon, time offsets, units, feature size,
-odometry, the edgetraj version and the run's config. Structured values are JSON-encoded.
+odometry, the camera offset of the training frames, the edgetraj version and the run's
+config. Structured values are JSON-encoded.
 
 This module uses only `onnx` (never torch, never onnxruntime): the runtime reads the
 metadata with it before it builds a session.
@@ -18,7 +19,7 @@ from edgetraj.errors import EdgetrajError
 
 PREFIX = "edgetraj."
 INT_KEYS = ("image_width", "image_height", "n_past", "horizon", "feature_size")
-FLOAT_KEYS = ("dt",)
+FLOAT_KEYS = ("dt", "camera_ahead_m")
 BOOL_KEYS = ("odometry",)
 JSON_KEYS = ("normalisation", "offsets_s", "config")
 KINDS = ("window", "encoder", "temporal", "step")
@@ -33,7 +34,7 @@ LAYOUTS = {
 
 
 def build_metadata(config: dict, kind: str, precision: str, feature_size: int,
-                   version: str, mean, std) -> dict[str, str]:
+                   version: str, mean, std, camera_ahead_m: float = 0.0) -> dict[str, str]:
     """The `metadata_props` of one exported file, as strings (see docs/export.md)."""
     if kind not in KINDS or precision not in PRECISIONS:
         raise ValueError(f"kind {kind!r} / precision {precision!r}")
@@ -55,6 +56,8 @@ def build_metadata(config: dict, kind: str, precision: str, feature_size: int,
         "offsets_s": json.dumps([round(dt * (k + 1), 9) for k in range(horizon)]),
         "units": UNITS,
         "odometry": "true" if config["model"].get("odometry") else "false",
+        # where the BEV camera was in the frames it learnt from (edgetraj.camera; 0: the paper's)
+        "camera_ahead_m": repr(float(camera_ahead_m)),
         "config": json.dumps(config, sort_keys=True),
     }
     if kind in ("encoder", "temporal", "step"):

@@ -58,6 +58,14 @@ def _avg_speed_kmh(xy: np.ndarray, horizon_s: float) -> float:
     return float(np.hypot(steps[:, 0], steps[:, 1]).sum() / horizon_s * 3.6)
 
 
+def _model_camera_ahead_m(model) -> float:
+    """The camera offset in a model's metadata (0 for files exported before it was there)."""
+    from edgetraj.onnx_metadata import read_metadata
+
+    path = model if isinstance(model, (str, os.PathLike)) else model[0]
+    return float(read_metadata(path).get("edgetraj.camera_ahead_m", 0.0))
+
+
 def _describe(model) -> str:
     if isinstance(model, (str, os.PathLike)):
         return str(model)
@@ -89,6 +97,12 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
                             + (f" ({len(missing)} of {len(rec)} images missing)"
                                if len(missing) > 1 else ""))
     p = Predictor(model, threads=threads)
+    ahead_m = recording_camera_ahead_m(rec.root)  # where the camera was, for the drawings
+    trained = _model_camera_ahead_m(model)
+    if abs(trained - ahead_m) > 1e-9:  # the model would predict from frames it never saw
+        raise EdgetrajError(f"{rec.root}: frames from a camera {ahead_m:g} m ahead of the ego, "
+                            f"but {_describe(model)} was trained on a camera {trained:g} m "
+                            "ahead (edgetraj.camera_ahead_m)")
     if len(rec) < p.n_past:
         raise EdgetrajError(f"{rec.table_path}: {len(rec)} frames, the model needs "
                             f"{p.n_past} past frames")
@@ -100,7 +114,6 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
     label = f"{Path(_describe(model)).name if p.kind in ('window', 'step') else 'streaming pair'} " \
             f"({p.precision}, {p.kind})"
 
-    ahead_m = recording_camera_ahead_m(rec.root)  # where the camera was, for the drawings
     rows: list[dict] = []
     with atomic_directory(out, overwrite=overwrite) as tmp:
         writer = None

@@ -55,3 +55,19 @@ def test_one_data_set_one_camera(tmp_path):
     with pytest.raises(EdgetrajError, match="different cameras"):
         load_dataset([a, b], cfg, with_frames=False)
     assert load_dataset([a, _with_camera(b, 8.0)], cfg, with_frames=False).camera_ahead_m == 8.0
+
+
+def test_models_carry_their_camera_and_refuse_frames_of_another(exported_dir, trained_run,
+                                                                recording_copy, tmp_path):
+    from edgetraj.export import export_run
+    from edgetraj.onnx_metadata import read_metadata
+    from edgetraj.predict import predict_recording
+
+    model = exported_dir / "model.int8.onnx"
+    assert read_metadata(model)["edgetraj.camera_ahead_m"] == 0.0
+    rec = _with_camera(recording_copy, 8.0)
+    with pytest.raises(EdgetrajError, match="camera 8 m ahead.*trained on a camera 0 m"):
+        predict_recording(str(model), rec, tmp_path / "pred")
+    assert not (tmp_path / "pred").exists()
+    with pytest.raises(EdgetrajError, match="camera 8 m ahead, but the run was trained on"):
+        export_run(trained_run, tmp_path / "exp", int8=True, calib_data=rec)
