@@ -58,14 +58,6 @@ def _avg_speed_kmh(xy: np.ndarray, horizon_s: float) -> float:
     return float(np.hypot(steps[:, 0], steps[:, 1]).sum() / horizon_s * 3.6)
 
 
-def _model_camera_ahead_m(model) -> float:
-    """The camera offset in a model's metadata (0 for files exported before it was there)."""
-    from edgetraj.onnx_metadata import read_metadata
-
-    path = model if isinstance(model, (str, os.PathLike)) else model[0]
-    return float(read_metadata(path).get("edgetraj.camera_ahead_m", 0.0))
-
-
 def _describe(model) -> str:
     if isinstance(model, (str, os.PathLike)):
         return str(model)
@@ -98,7 +90,10 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
                                if len(missing) > 1 else ""))
     p = Predictor(model, threads=threads)
     ahead_m = recording_camera_ahead_m(rec.root)  # where the camera was, for the drawings
-    trained = _model_camera_ahead_m(model)
+    # the model's camera, from the metadata the Predictor read (0 for files exported before
+    # the key existed; a streaming pair: the encoder's, which sees the frames)
+    meta = p.metadata.get("encoder", p.metadata)
+    trained = float(meta.get("edgetraj.camera_ahead_m", 0.0))
     if abs(trained - ahead_m) > 1e-9:  # the model would predict from frames it never saw
         raise EdgetrajError(f"{rec.root}: frames from a camera {ahead_m:g} m ahead of the ego, "
                             f"but {_describe(model)} was trained on a camera {trained:g} m "

@@ -172,8 +172,8 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
         _epoch_batches(tr, cfg, rng)
     loss_fn = torch.nn.MSELoss()
     # per-window loss weights (all 1 unless train.stop_weight says otherwise)
-    weights = np.where(stopping_windows(tr)[0], cfg.train.stop_weight, 1.0).astype(np.float32)
-    val_weights = np.where(stopping_windows(va)[0], cfg.train.stop_weight, 1.0)
+    weights = _stop_weights(tr, cfg.train.stop_weight).astype(np.float32)
+    val_weights = _stop_weights(va, cfg.train.stop_weight)
     epochs = range(start_epoch, cfg.train.epochs + 1)
     bar = None
     if progress:
@@ -242,6 +242,11 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
             "epochs_run": int(rows[-1]["epoch"]) if rows else 0}
     write_json(out / "run.json", run)
     return run
+
+
+def _stop_weights(w: Windows, stop_weight: float) -> np.ndarray:
+    """Per-window loss weights: stop_weight where the ego stops within the horizon, else 1."""
+    return np.where(stopping_windows(w)[0], stop_weight, 1.0)
 
 
 def _epoch_batches(tr: Windows, cfg: Config, rng: np.random.Generator):
