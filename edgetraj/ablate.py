@@ -196,11 +196,11 @@ def bar_chart(r: dict, path: Path) -> None:
             cv2.putText(img, f"L{d}", (x + 6, H - pad + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
                         (0, 0, 0), 1)
         for bi, (name, b) in enumerate(lv["baselines"].items()):
-            colour = [(0, 0, 220), (0, 150, 0), (160, 0, 160)][bi % 3]
+            colour = [(0, 0, 220), (0, 150, 0), (160, 0, 160), (0, 140, 220)][bi % 4]
             y = y_of(b["ade_m"])
             cv2.line(img, (x0 - 5, y), (x0 + 50 * len(depths), y), colour, 2)
             cv2.putText(img, SHORT_NAMES.get(name, name),
-                        (x0 + 50 * len(depths) - 40 - 70 * bi, y - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1)
+                        (x0 + 50 * len(depths) - 40 - 60 * bi, y - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1)
         cv2.putText(img, level, (x0, H - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1)
     ok, buf = cv2.imencode(".png", img)
     with atomic_path(path) as tmp:

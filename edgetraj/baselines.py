@@ -1,6 +1,6 @@
 """Kinematic baselines from odometry (numpy only), on the same windows as the model.
 
-Both use only what the car knew at the last past frame, in its own ego frame:
+All use only what the car knew at the last past frame, in its own ego frame:
 - constant velocity (CV): the velocity of the last past step (past positions, finite
   difference), held for the whole horizon;
 - constant turn rate and velocity (CTRV): the same speed, and the yaw rate of the last past
@@ -13,6 +13,13 @@ the speed column disagrees with the motion (16.8 km/h where positions move 1.4 k
   the stronger baseline: the last frame's speed, not the mean over the last 0.5 s step. It
   is also exactly the prior a `model.prior = "ctrv"` network corrects
   (TemporalHead.kinematic_prior), so it says what the images add.
+- CCA from odometry (constant curvature and acceleration; Schubert et al. 2008 compare it
+  with CV, CTRV and CTRA): the last speed, the acceleration from the last two speeds, and
+  the last frame's curvature (yaw rate / speed), held; the car stops instead of reversing.
+  A car that has begun to brake for a pedestrian is predicted to stop, roughly where it
+  does: this is the kinematics a learned model has to beat on stopping windows (the prior
+  of `model.prior = "cca"`). Curvature, not yaw rate, is held because a car that brakes on
+  a bend keeps its line; CTRA's constant yaw rate would spiral inwards as it slows.
 """
 
 from __future__ import annotations
@@ -74,11 +81,37 @@ def constant_turn_rate_odometry(odometry, offsets) -> np.ndarray:
     return np.stack([v * offsets * sx, v * offsets * sy], axis=-1)
 
 
+# Below this speed (m/s) the curvature is yaw rate / CCA_MIN_SPEED: a car moving off from
+# standstill has no meaningful curvature yet (w / v would blow up as v -> 0).
+CCA_MIN_SPEED = 1.0
+
+
+def constant_curvature_acceleration_odometry(odometry, offsets, t_past=None) -> np.ndarray:
+    """(N, n, 2) [speed m/s, yaw rate rad/s] -> (N, H, 2). Path length s(t) = v t + a t^2 / 2
+    up to the stop time v / -a (then the car stands), heading change k s with curvature
+    k = w / v; x = s sin(ks)/(ks), y = s (1 - cos ks)/(ks). The acceleration is the last two
+    speeds' difference over their time step (t_past, seconds; else the offsets' step)."""
+    v = odometry[:, -1, 0, None].astype(np.float64)
+    w = odometry[:, -1, 1, None].astype(np.float64)
+    step = (t_past[:, -1] - t_past[:, -2])[:, None] if t_past is not None else offsets[0]
+    acc = (v - odometry[:, -2, 0, None]) / np.maximum(step, 1e-3)
+    t = offsets[None, :]
+    tc = np.minimum(t, v / np.maximum(-acc, 1e-6))
+    s = v * tc + 0.5 * acc * tc * tc
+    a = w * s / np.maximum(v, CCA_MIN_SPEED)
+    small = np.abs(a) < 1e-3
+    a_safe = np.where(small, 1.0, a)
+    sx = np.where(small, 1 - a * a / 6, np.sin(a) / a_safe)
+    sy = np.where(small, a / 2, (1 - np.cos(a)) / a_safe)
+    return np.stack([s * sx, s * sy], axis=-1)
+
+
 # From the past positions (the paper's data, where the speed column is unreliable).
 BASELINES = {"constant_velocity": constant_velocity, "constant_turn_rate": constant_turn_rate}
 # Short names for tables and charts.
 SHORT_NAMES = {"constant_velocity": "CV", "constant_turn_rate": "CTRV",
-               "constant_turn_rate_odometry": "CTRV-odo"}
+               "constant_turn_rate_odometry": "CTRV-odo",
+               "constant_curvature_acceleration_odometry": "CCA-odo"}
 
 
 def all_baselines(w) -> dict[str, np.ndarray]:
@@ -86,4 +119,7 @@ def all_baselines(w) -> dict[str, np.ndarray]:
     out = {name: fn(w.past.astype(np.float64), w.t_past, w.offsets)
            for name, fn in BASELINES.items()}
     out["constant_turn_rate_odometry"] = constant_turn_rate_odometry(w.odometry, w.offsets)
+    if w.odometry.shape[1] >= 2:  # needs two speeds for the acceleration
+        out["constant_curvature_acceleration_odometry"] = \
+            constant_curvature_acceleration_odometry(w.odometry, w.offsets, w.t_past)
     return out

@@ -59,7 +59,9 @@ class ModelConfig:
     # Off by default: the paper's claim is images only.
     odometry: bool = False
     # "ctrv": learn a correction to a constant-turn-rate extrapolation of the last odometry
-    # sample (needs odometry); "none": learn the whole trajectory (the paper's setting).
+    # sample (needs odometry); "cca": to a constant curvature and acceleration one (the last
+    # two speeds give the acceleration; a braking car is predicted to stop); "none": learn
+    # the whole trajectory (the paper's setting).
     prior: str = "none"
     # With the prior: below this last-frame speed (m/s) the output is the prior itself (the
     # car stays put) and the correction is off; 0 disables. The correction otherwise
@@ -200,10 +202,12 @@ def validate(cfg: Config) -> None:
         (len(m.conv_channels) == len(m.conv_strides), "model.conv_channels and conv_strides differ in length"),
         (1 <= m.lstm_layers <= 8, "model.lstm_layers must be 1..8"),
         (0 <= m.lstm_dropout < 1 and 0 <= m.fc_dropout < 1, "dropouts must be in [0, 1)"),
-        (m.prior in ("none", "ctrv"), "model.prior must be none or ctrv"),
-        (m.prior == "none" or m.odometry, "model.prior = ctrv needs model.odometry = true"),
+        (m.prior in ("none", "ctrv", "cca"), "model.prior must be none, ctrv or cca"),
+        (m.prior == "none" or m.odometry, f"model.prior = {m.prior} needs model.odometry = true"),
+        (m.prior != "cca" or d.n_past >= 2, "model.prior = cca needs data.n_past >= 2 (two "
+         "speeds give the acceleration)"),
         (m.standstill_speed >= 0 and (m.standstill_speed == 0 or m.prior != "none"),
-         "model.standstill_speed needs model.prior = ctrv (and must be >= 0)"),
+         "model.standstill_speed needs model.prior = ctrv or cca (and must be >= 0)"),
         (t.select in ("val_loss", "val_ade"), "train.select must be val_loss or val_ade"),
         (t.stop_weight > 0, "train.stop_weight must be > 0"),
         (t.lr_schedule in ("constant", "cosine"), "train.lr_schedule must be constant or cosine"),

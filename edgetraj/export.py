@@ -154,7 +154,7 @@ def _short_prior_(temporal) -> None:
 
     import torch
 
-    if temporal.prior == "none":
+    if temporal.prior != "ctrv":  # cca keeps kinematic_prior's ops (its own rewrite: to do)
         return
     t = temporal.offsets
     angles = torch.stack([t, t / 2], -1).flatten()  # x1, y1, x2, y2, ...
@@ -233,9 +233,11 @@ def _step_module(encoder, temporal, n: int):
             self.register_buffer("zero", torch.zeros(layers, 1, hid))
 
         def forward(self, frame, state_h, state_c, odometry=None):
+            # odometry: the new frame's (1, 2); with the cca prior the previous frame's and
+            # the new one's (1, 2, 2), since the acceleration needs two speeds
             x = self.encoder(frame)  # (1, F)
             if temporal.odometry:
-                x = torch.cat([x, odometry], 1)
+                x = torch.cat([x, odometry if odometry.dim() == 2 else odometry[:, -1]], 1)
             h0, c0 = torch.cat([self.zero, state_h], 1), torch.cat([self.zero, state_c], 1)
             hs, cs = [], []
             for k, cell in enumerate(getattr(self, CELLS)):
@@ -243,7 +245,9 @@ def _step_module(encoder, temporal, n: int):
                 hs.append(x)
                 cs.append(c)
             # the run that started n-1 frames ago is done; head + prior as TemporalHead.forward
-            y = temporal.output(x[n - 1:], None if odometry is None else odometry[:, None])
+            if odometry is not None and odometry.dim() == 2:
+                odometry = odometry[:, None]
+            y = temporal.output(x[n - 1:], odometry)
             return y, torch.stack(hs)[:, :n - 1], torch.stack(cs)[:, :n - 1]
 
     return Step().eval()
@@ -368,11 +372,24 @@ def _chain(enc, tmp, feeds: dict[str, np.ndarray], n: int) -> np.ndarray:
 
 
 STEP_INPUTS = ["frame", "state_h", "state_c"]
+
+
+def step_odometry_frames(prior: str) -> int:
+    """Frames of odometry the step model takes: the new one, and for cca the one before."""
+    return 2 if prior == "cca" else 1
+
+
+def step_odometry(odo: np.ndarray, t: int, frames: int) -> np.ndarray:
+    """The step model's odometry feed at step t of a window's (n, 2) odometry: (1, 2), or
+    (1, 2, 2) [previous, new] (the first step repeats the new frame: no earlier one)."""
+    if frames == 1:
+        return odo[t:t + 1]
+    return odo[[max(t - 1, 0), t]][None]
 STEP_OUTPUTS = ["trajectory", "state_h_out", "state_c_out"]
 
 
 def _step_windows(sess, feeds: dict[str, np.ndarray], n: int, shape: tuple,
-                  calibration: bool = False):
+                  calibration: bool = False, odometry_frames: int = 1):
     """Each window through the step model from a zero state, frame by frame: the final
     trajectories (B, 2H); or, with `calibration`, the feeds of each window's last step
     (its frame and the state the first n-1 frames left), for calibrating the INT8 step."""
@@ -383,7 +400,7 @@ def _step_windows(sess, feeds: dict[str, np.ndarray], n: int, shape: tuple,
         for t in range(n):
             f = {"frame": frames[b, t:t + 1], "state_h": h, "state_c": c}
             if odo is not None:
-                f["odometry"] = odo[b, t:t + 1]
+                f["odometry"] = step_odometry(odo[b], t, odometry_frames)
             if calibration and t == n - 1:
                 last.append(f)
                 break
@@ -469,6 +486,7 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
     window_t, encoder_t, temporal_t, step_t = _wrappers(net, cfg)
     feat_size = encoder_t.out_features
     state_shape = (net.temporal.lstm.num_layers, n - 1, net.temporal.lstm.hidden_size)
+    step_odo = step_odometry_frames(cfg.model.prior)
     cfg_dict = cfg.to_dict()
     warn: list[str] = []
     files: dict[str, dict] = {}
@@ -516,7 +534,9 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
             _torch_export(temporal_t, targs, work / "temporal.fp32.onnx", tnames, "trajectory")
             finish("temporal.fp32.onnx", "temporal", "fp32")
             zeros = torch.zeros(state_shape)
-            sargs = (args[0][0, :1], zeros, zeros) + ((args[1][0, :1],) if odo else ())
+            sargs = (args[0][0, :1], zeros, zeros) + (
+                (torch.from_numpy(step_odometry(ex["odometry"][0], n - 1, step_odo)),)
+                if odo else ())
             _torch_export(step_t, sargs, work / "step.fp32.onnx",
                           STEP_INPUTS + (["odometry"] if odo else []), STEP_OUTPUTS,
                           dynamic_batch=False)
@@ -545,7 +565,8 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
                 np.max(np.abs(chain - pred["fp32"])))
             step32 = make_session(work / "step.fp32.onnx", threads)
             parity["step_vs_window_fp32_max_abs_m"] = float(np.max(np.abs(
-                _step_windows(step32, test_feeds, n, state_shape) - pred["fp32"])))
+                _step_windows(step32, test_feeds, n, state_shape,
+                              odometry_frames=step_odo) - pred["fp32"])))
         for k, v in parity.items():
             if v > PARITY_TOLERANCE_M:
                 warn.append(f"parity {k} = {v:.3g} m exceeds {PARITY_TOLERANCE_M:g} m")
@@ -600,7 +621,8 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
                                             **qargs)
                 finish("temporal.int8.onnx", "temporal", "int8", m)
                 say("quantizing the streaming step model")
-                sfeeds = _step_windows(step32, cal, n, state_shape, calibration=True)
+                sfeeds = _step_windows(step32, cal, n, state_shape, calibration=True,
+                                       odometry_frames=step_odo)
                 m = quantize.quantize_model(work / "step.fp32.onnx", work / "step.int8.onnx",
                                             sfeeds, work / "q", **qargs)
                 finish("step.int8.onnx", "step", "int8", m)
@@ -614,7 +636,8 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
                                                 make_session(work / "temporal.int8.onnx", threads),
                                                 test_feeds, n)
                 pred["int8_step"] = _step_windows(make_session(work / "step.int8.onnx", threads),
-                                                  test_feeds, n, state_shape)
+                                                  test_feeds, n, state_shape,
+                                                  odometry_frames=step_odo)
             diff = np.abs(pred["int8"] - pred["fp32"])
             report["parity"]["int8_vs_fp32_max_abs_m"] = float(diff.max())
             report["parity"]["int8_vs_fp32_mean_abs_m"] = float(diff.mean())

@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from edgetraj.baselines import CCA_MIN_SPEED
 from edgetraj.config import Config, ModelConfig
 
 # ImageNet-style per-channel statistics; any fixed affine map works, it only centres inputs.
@@ -88,6 +89,8 @@ class TemporalHead(nn.Module):
     extrapolation of the last odometry sample (speed, yaw rate) instead of the whole
     trajectory: kinematics is exact for cruising and bends, so the images only have to
     explain what kinematics cannot (braking for a pedestrian, moving off, a car ahead).
+    `model.prior = "cca"` also holds the last acceleration, so a car that has begun to
+    brake is already predicted to stop; the images then only have to say when it will.
     """
 
     def __init__(self, m: ModelConfig, in_features: int, horizon: int, dt: float = 0.5):
@@ -102,6 +105,7 @@ class TemporalHead(nn.Module):
             nn.Linear(m.head_fc1, m.head_fc2), nn.ReLU(inplace=True), nn.Dropout(m.fc_dropout),
             nn.Linear(m.head_fc2, 2 * horizon),
         )
+        self.dt = dt  # the past frames' spacing too (consecutive recording rows, dt apart)
         if self.prior != "none":
             self.register_buffer("offsets", dt * torch.arange(1, horizon + 1, dtype=torch.float32))
             # the prior (metres) enters in the head's normalised units: 1 / target_std while
@@ -112,17 +116,33 @@ class TemporalHead(nn.Module):
             self.register_buffer("mean_scaled", torch.zeros(2 * horizon))
 
     def kinematic_prior(self, odometry: torch.Tensor) -> torch.Tensor:
-        """(B, n, 2) [speed m/s, yaw rate rad/s] -> (B, 2H) CTRV positions in the ego frame of
-        the last past frame (x forward, y left), metres: x = v sin(wt)/w, y = v (1-cos wt)/w."""
+        """(B, n, 2) [speed m/s, yaw rate rad/s] -> (B, 2H) positions in the ego frame of the
+        last past frame (x forward, y left), metres, along a circle: x = s sin(a)/a,
+        y = s (1 - cos a)/a for path length s and heading change a at each offset.
+
+        "ctrv": s = v t, a = w t (the last frame's speed and yaw rate held).
+        "cca": constant curvature and acceleration (as baselines.py): the acceleration is
+        the last two speeds' difference over dt, the car stops rather than reverses
+        (t is capped at the stop time v / -a), and a = (w / v) s keeps the curvature, so
+        a braking car keeps its line instead of turning tighter as it slows.
+        """
         v, w = odometry[:, -1, 0:1], odometry[:, -1, 1:2]
-        a = w * self.offsets  # heading change at each offset, (B, H)
+        t = self.offsets
+        if self.prior == "cca":
+            acc = (v - odometry[:, -2, 0:1]) / self.dt
+            # for acc >= 0 the stop time is ~v / 1e-6: never reached
+            tc = torch.minimum(t, v / torch.clamp(-acc, min=1e-6))
+            s = v * tc + 0.5 * acc * tc * tc
+            a = w * s / torch.clamp(v, min=CCA_MIN_SPEED)
+        else:
+            s = v * t
+            a = w * t  # heading change at each offset, (B, H)
         small = a.abs() < 1e-3
         a_safe = torch.where(small, torch.ones_like(a), a)
-        t = self.offsets
         # sin(a)/a and (1 - cos a)/a, with their series where a is ~0 (straight driving)
         sx = torch.where(small, 1 - a * a / 6, torch.sin(a) / a_safe)
         sy = torch.where(small, a / 2, (1 - torch.cos(a)) / a_safe)
-        return torch.stack([v * t * sx, v * t * sy], dim=-1).flatten(1)  # x1, y1, x2, ...
+        return torch.stack([s * sx, s * sy], dim=-1).flatten(1)  # x1, y1, x2, ...
 
     def forward(self, features: torch.Tensor, odometry: torch.Tensor | None = None):
         if self.odometry:

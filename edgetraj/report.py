@@ -77,7 +77,8 @@ def paths_figure(ds, w, preds: dict[str, np.ndarray], path: Path) -> list[str]:
         color="tab:red", marker="s", lw=2), "CNN-LSTM INT8": dict(color="tab:orange", ls="--", lw=1.5),
         "constant_velocity": dict(color="grey", ls=":", lw=1.5),
         "constant_turn_rate": dict(color="black", ls="-.", lw=1),
-        "constant_turn_rate_odometry": dict(color="tab:green", ls="-.", lw=1)}
+        "constant_turn_rate_odometry": dict(color="tab:green", ls="-.", lw=1),
+        "constant_curvature_acceleration_odometry": dict(color="tab:purple", ls="--", lw=1)}
     for ax, (tag, i) in zip(axes[0], chosen, strict=True):
         frame = ds.frames[w.frame_idx[i, -1]]
         h, wd = frame.shape[:2]

@@ -75,13 +75,13 @@ def main() -> None:
     if insp.get("tags"):
         print("          tags: " + ", ".join(f"{k} {v}" for k, v in insp["tags"].items() if v))
     print(f"model     {run_dir}  (test windows: {ev['windows']})")
-    print(f"          {'':28s} {'ADE m':>7s} {'FDE m':>7s} {'ARMSE m':>8s} {'AMAPE %':>8s}")
+    print(f"          {'':40s} {'ADE m':>7s} {'FDE m':>7s} {'ARMSE m':>8s} {'AMAPE %':>8s}")
     rows = [("CNN-LSTM (FP32)", ev)] + list(ev["baselines"].items())
     for name, m in rows:
-        print(f"          {name:28s} {m['ade_m']:7.3f} {m['fde_m']:7.3f} {m['armse']:8.3f} "
+        print(f"          {name:40s} {m['ade_m']:7.3f} {m['fde_m']:7.3f} {m['armse']:8.3f} "
               f"{m['amape']:8.1f}")
     acc = exp["accuracy"]
-    print(f"          {'INT8 (ONNX Runtime)':28s} {acc['int8']['ade_m']:7.3f} "
+    print(f"          {'INT8 (ONNX Runtime)':40s} {acc['int8']['ade_m']:7.3f} "
           f"{acc['int8']['fde_m']:7.3f}   (INT8 ADE {100 * acc['ade_increase_rel']:+.2f} % vs FP32, "
           f"gate {'passed' if acc['passed'] else 'FAILED'})")
     print(f"plot      {OUT / 'test_paths.png'}")

@@ -20,7 +20,8 @@ def test_ablation_table_and_json(synthetic_recording, tmp_path):
     seeds = [x["ade_m"] for x in v["per_seed"]]
     assert len(seeds) == 2 and abs(sum(seeds) / 2 - v["ade_m"]) < 1e-9
     assert lv["variants"]["1"]["parameters"] < v["parameters"]  # one LSTM layer fewer
-    assert set(lv["baselines"]) == {"constant_velocity", "constant_turn_rate", "constant_turn_rate_odometry"}
+    assert set(lv["baselines"]) == {"constant_velocity", "constant_turn_rate", "constant_turn_rate_odometry",
+                                 "constant_curvature_acceleration_odometry"}
     md = (out / "ablation.md").read_text()
     assert "CNN-LSTM, 2 LSTM layers" in md and "constant_velocity" in md
     # the synthetic test split holds no stop: the stopping-window ADE is n/a, not 0

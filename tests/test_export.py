@@ -328,11 +328,14 @@ def test_odometry_models_take_a_second_input(synthetic_recording, tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["export.json", "model.fp32.onnx"]
 
 
-@pytest.mark.parametrize("standstill", ["0", "0.5"])
-def test_kinematic_prior_models_export_with_parity(synthetic_recording, tmp_path, standstill):
+@pytest.mark.parametrize("prior,standstill", [("ctrv", "0"), ("ctrv", "0.5"), ("cca", "0.5")])
+def test_kinematic_prior_models_export_with_parity(synthetic_recording, tmp_path, prior,
+                                                   standstill):
     """model.prior = ctrv adds the CTRV extrapolation (Sin/Cos/Where on the odometry) after
     the folded de-normalisation, optionally switched to the bare prior at standstill: the
-    ONNX models (window, streaming, step) still match torch and each other."""
+    ONNX models (window, streaming, step) still match torch and each other. cca also reads
+    the previous frame's speed: its step model takes [previous, new] odometry, and the
+    runtime's pushes give the window model's trajectories."""
     from conftest import tiny_config
 
     from edgetraj.export import export_run
@@ -340,7 +343,7 @@ def test_kinematic_prior_models_export_with_parity(synthetic_recording, tmp_path
 
     run = tmp_path / "run"
     train([synthetic_recording], run,
-          tiny_config("model.odometry=true", "model.prior=ctrv", "train.epochs=1",
+          tiny_config("model.odometry=true", f"model.prior={prior}", "train.epochs=1",
                       f"model.standstill_speed={standstill}"),
           progress=False, log=lambda m: None)
     r = export_run(run, tmp_path / "exp", int8=True, streaming=True, calib_samples=4)
@@ -349,7 +352,33 @@ def test_kinematic_prior_models_export_with_parity(synthetic_recording, tmp_path
     assert r["parity"]["streaming_vs_window_fp32_max_abs_m"] < 1e-5
     assert r["parity"]["step_vs_window_fp32_max_abs_m"] < 1e-5
     nodes = r["files"]["model.fp32.onnx"]["nodes"]
-    assert nodes["Sin"] == 1 and nodes["Pow"] == 1 and "Cos" not in nodes  # export._short_prior_
+    if prior == "ctrv":
+        assert nodes["Sin"] == 1 and nodes["Pow"] == 1 and "Cos" not in nodes  # _short_prior_
+    else:
+        import cv2
+        import numpy as np
+
+        from edgetraj.recording import load_recording
+        from edgetraj.runtime.predictor import Predictor
+
+        step = _session(tmp_path / "exp" / "step.fp32.onnx")
+        assert [i.shape for i in step.get_inputs() if i.name == "odometry"] == [[1, 2, 2]]
+        rec = load_recording(synthetic_recording)
+        frames = [cv2.imread(str(rec.image_path(i))) for i in range(7)]
+        odo = [[4.0 - 0.6 * i, 0.05] for i in range(7)]  # braking: the acceleration matters
+        for name in ("step.fp32.onnx", "step.int8.onnx"):
+            win = Predictor(tmp_path / "exp" / name.replace("step", "model"))
+            stream = Predictor(tmp_path / "exp" / name)
+            a = [win.push(f, odometry=o) for f, o in zip(frames, odo, strict=True)]
+            b = [stream.push(f, odometry=o) for f, o in zip(frames, odo, strict=True)]
+            tol = 1e-4 if "fp32" in name else 0.3
+            for x, y in zip(a, b, strict=True):
+                assert (x is None) == (y is None)
+                if x is not None:
+                    np.testing.assert_allclose(y, x, atol=tol)
+            n = win.n_past
+            np.testing.assert_allclose(stream.predict_window(frames[:n], odo[:n]), a[n - 1],
+                                       atol=tol)
     if standstill != "0":  # the gate is in the graph: a standing car gets exactly no motion
         import numpy as np
 

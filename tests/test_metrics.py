@@ -48,3 +48,32 @@ def test_baselines_straight_and_turning():
     cv = constant_velocity(ego[None], t_past, offsets)[0]
     assert np.linalg.norm(cv[-1] - truth[-1]) > np.linalg.norm(pred[-1] - truth[-1])
     del v
+
+
+def test_constant_curvature_acceleration_stops_a_braking_car_and_keeps_its_line():
+    """CCA-odo: a car braking at 2 m/s^2 from 4 m/s stops after 4 m and stays there; with no
+    acceleration it is CTRV exactly; on a bend it keeps the curvature while it slows; a car
+    accelerating from standstill moves off without a blow-up of w / v."""
+    from edgetraj.baselines import (
+        constant_curvature_acceleration_odometry,
+        constant_turn_rate_odometry,
+    )
+
+    t = 0.5 * np.arange(1, 6)
+    odo = np.array([[[5.0, 0.0], [4.0, 0.0]],     # braking 2 m/s^2 (speeds 0.5 s apart)
+                    [[8.0, 0.2], [8.0, 0.2]],     # steady on a bend
+                    [[6.0, 0.3], [4.0, 0.2]],     # braking on a bend: curvature 0.05 / m
+                    [[0.0, 0.0], [0.5, 0.0]]])    # moving off at 1 m/s^2
+    p = constant_curvature_acceleration_odometry(odo, t)
+    tc = np.minimum(t, 2.0)  # v t + a t^2 / 2 until the stop at t = 2 s, then it stands
+    s = 4 * tc - tc * tc
+    np.testing.assert_allclose(p[0, :, 0], s, atol=1e-12)
+    np.testing.assert_allclose(p[0, :, 1], 0, atol=1e-12)
+    np.testing.assert_allclose(p[1], constant_turn_rate_odometry(odo[1:2], t)[0], atol=1e-9)
+    # on the circle of radius 1 / 0.05 = 20 m about (0, 20): every point, whatever the speed
+    np.testing.assert_allclose(np.hypot(p[2, :, 0], p[2, :, 1] - 20.0), 20.0, atol=1e-9)
+    np.testing.assert_allclose(p[3, :, 0], 0.5 * t + 0.5 * t * t, atol=1e-12)
+    # the time step of t_past, when given, sets the acceleration
+    t_past = np.array([[-1.0, 0.0]] * 4)
+    q = constant_curvature_acceleration_odometry(odo, t, t_past)
+    np.testing.assert_allclose(q[0, :, 0], 4 * t - 0.5 * t * t, atol=1e-12)  # 1 m/s^2

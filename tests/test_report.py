@@ -17,7 +17,8 @@ def test_report_tables_and_figures(trained_run, exported_dir, synthetic_recordin
     assert rep["test_windows"] > 0
     for key in ("overall", "stops", "per_tag", "baselines"):
         assert key in rep["fp32"]
-    assert set(rep["fp32"]["baselines"]) == {"constant_velocity", "constant_turn_rate", "constant_turn_rate_odometry"}
+    assert set(rep["fp32"]["baselines"]) == {"constant_velocity", "constant_turn_rate", "constant_turn_rate_odometry",
+                                 "constant_curvature_acceleration_odometry"}
     assert rep["int8_vs_fp32"]["int8_minus_fp32_max_m"]["max"] >= 0
     assert "missed-stop rate" in (out / "safety.md").read_text()
     for png in ("int8_error.png", "paths.png"):

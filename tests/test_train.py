@@ -118,7 +118,8 @@ def test_cli_train_evaluate_end_to_end(synthetic_recording, tmp_path):
     out = json.loads(r.output)
     for key in ("armse", "amape", "aed", "ade_m", "fde_m", "windows", "baselines"):
         assert key in out
-    assert set(out["baselines"]) == {"constant_velocity", "constant_turn_rate", "constant_turn_rate_odometry"}
+    assert set(out["baselines"]) == {"constant_velocity", "constant_turn_rate", "constant_turn_rate_odometry",
+                                 "constant_curvature_acceleration_odometry"}
     assert out["windows"] > 0 and out["ade_m"] > 0
     import cv2
 
@@ -239,6 +240,33 @@ def test_kinematic_prior_is_constant_turn_rate_and_the_network_learns_a_correcti
         np.testing.assert_allclose(net(frames, odo).numpy().reshape(2, -1, 2), prior, atol=1e-5)
 
 
+def test_cca_prior_is_the_cca_baseline_and_stops_a_braking_car():
+    """model.prior = cca: the same formula as the CCA-odo baseline (acceleration from the last
+    two speeds, dt apart; no reversing), so a zero correction predicts the stop."""
+    import numpy as np
+    import torch
+    from conftest import tiny_config
+
+    from edgetraj.baselines import constant_curvature_acceleration_odometry
+    from edgetraj.model import build_model
+
+    cfg = tiny_config("model.odometry=true", "model.prior=cca")
+    net = build_model(cfg).eval()
+    n = cfg.data.n_past
+    rng = np.random.default_rng(0)
+    odo = np.concatenate([rng.uniform(0, 12, (64, n, 1)), rng.uniform(-0.5, 0.5, (64, n, 1))], -1)
+    odo[:8, -1, 1] = 0.0  # straight
+    odo[8:16, -1, 0] = 0.0  # standing
+    odo = odo.astype(np.float32)
+    t = cfg.data.dt * np.arange(1, cfg.data.horizon + 1)
+    prior = net.temporal.kinematic_prior(torch.from_numpy(odo)).numpy().reshape(64, -1, 2)
+    want = constant_curvature_acceleration_odometry(odo, t)
+    np.testing.assert_allclose(prior, want, atol=1e-4)
+    braking = np.array([[[8.0, 0.0]] * (n - 1) + [[6.0, 0.0]]], np.float32)  # -4 m/s^2
+    stop = net.temporal.kinematic_prior(torch.from_numpy(braking)).numpy().reshape(-1, 2)
+    np.testing.assert_allclose(stop[-1], [6.0 * 6.0 / 8.0, 0.0], atol=1e-5)  # v^2 / 2|a|
+
+
 def test_prior_needs_odometry():
     import pytest
     from conftest import tiny_config
@@ -247,7 +275,7 @@ def test_prior_needs_odometry():
 
     with pytest.raises(EdgetrajError, match="needs model.odometry"):
         tiny_config("model.prior=ctrv")
-    with pytest.raises(EdgetrajError, match="none or ctrv"):
+    with pytest.raises(EdgetrajError, match="none, ctrv or cca"):
         tiny_config("model.odometry=true", "model.prior=cv")
 
 

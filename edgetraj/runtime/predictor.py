@@ -119,6 +119,10 @@ class Predictor:
                 raise EdgetrajError(f"{paths[0]}: state input shape {shape} is not "
                                     f"(layers, n_past - 1 = {self.n_past - 1}, hidden)")
             self._state_shape = tuple(shape)
+            # a cca-prior step model takes [previous, new] odometry (1, 2, 2): two speeds
+            # give the acceleration; every other model the new frame's (1, 2)
+            odo_in = [i for i in self.sessions[0].get_inputs() if i.name == "odometry"]
+            self._step_odo_frames = 2 if odo_in and len(odo_in[0].shape) == 3 else 1
         self.reset()
 
     # -- model I/O ---------------------------------------------------------------------------
@@ -142,10 +146,14 @@ class Predictor:
             raise EdgetrajError(f"{self.paths[0]}: outputs {outs} lack the next state "
                                 "(state_h_out, state_c_out)")
 
-    def _step(self, image: np.ndarray, odometry, state: tuple) -> tuple:
-        """One step-model run: (trajectory (1, 2H), (state_h, state_c))."""
+    def _step(self, image: np.ndarray, odometry, state: tuple, previous=None) -> tuple:
+        """One step-model run: (trajectory (1, 2H), (state_h, state_c)). `odometry` is the
+        new frame's (1, 2); `previous` the frame before's (1, 2), if any."""
         feeds = {"frame": image[None], "state_h": state[0], "state_c": state[1]}
         if self.uses_odometry:
+            if self._step_odo_frames == 2:
+                odometry = np.concatenate([odometry if previous is None else previous,
+                                           odometry])[None]
             feeds["odometry"] = odometry
         y, h, c = self.sessions[0].run(None, feeds)
         return y, (h, c)
@@ -225,7 +233,8 @@ class Predictor:
         if self.kind == "step":  # n steps from a zero state: the stream's state is untouched
             state = self._zero_state()
             for k in range(self.n_past):
-                y, state = self._step(images[k], None if odo is None else odo[:, k], state)
+                y, state = self._step(images[k], None if odo is None else odo[:, k], state,
+                                      None if odo is None or k == 0 else odo[:, k - 1])
             return np.asarray(y, np.float32).reshape(self.horizon, 2)
         feats = self._encode(images)  # the encoder's batch axis takes the n frames at once
         return self._run_trajectory(self.sessions[1], "features", feats[None], odo)[0]
@@ -234,6 +243,7 @@ class Predictor:
         """Forget the stream (a new drive, or a gap the model must not bridge)."""
         self._cache: deque = deque(maxlen=self.n_past)  # model inputs or encoder features
         self._odo: deque = deque(maxlen=self.n_past)
+        self._prev_odo: np.ndarray | None = None  # the step model's previous odometry
         self._last_t: float | None = None
         self._timed: bool | None = None
         self._pushed = 0
@@ -267,7 +277,8 @@ class Predictor:
             self._last_t = float(timestamp)
         self._pushed += 1
         if self.kind == "step":
-            y, self._state = self._step(image, odo, self._state)
+            y, self._state = self._step(image, odo, self._state, self._prev_odo)
+            self._prev_odo = odo
             if self._pushed < self.n_past:
                 return None
             return np.asarray(y, np.float32).reshape(self.horizon, 2)
