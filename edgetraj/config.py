@@ -89,6 +89,12 @@ class TrainConfig:
     # (safety.stopping_windows; ~2 % of Level 2's windows), relative to 1 for the others: the
     # plain MSE barely sees the stops that the missed-stop rate is about. 1 = the plain MSE.
     stop_weight: float = 1.0
+    # How the loss scales what the network learns (the target, or the correction to the
+    # prior): "per_output" divides each of the 2H coordinates by its own std over the training
+    # split, so x1 (std ~4 cm for a correction) weighs as much as x5 (~1.5 m); "shared"
+    # divides all by one std, so the loss is the MSE in metres (scaled) and the far offsets,
+    # where a stop is missed or not, weigh what they do in ADE and FDE.
+    target_norm: str = "per_output"
     seed: int = 0
     threads: int = 2
     # Small random shifts of the whole window's frames (pixels at model resolution); helps
@@ -210,6 +216,7 @@ def validate(cfg: Config) -> None:
          "model.standstill_speed needs model.prior = ctrv or cca (and must be >= 0)"),
         (t.select in ("val_loss", "val_ade"), "train.select must be val_loss or val_ade"),
         (t.stop_weight > 0, "train.stop_weight must be > 0"),
+        (t.target_norm in ("per_output", "shared"), "train.target_norm must be per_output or shared"),
         (t.lr_schedule in ("constant", "cosine"), "train.lr_schedule must be constant or cosine"),
         (t.optimizer in ("adam", "nadam"), "train.optimizer must be adam or nadam"),
         (t.batch_size >= 1 and t.epochs >= 1, "train.batch_size and train.epochs must be >= 1"),

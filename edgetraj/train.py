@@ -145,8 +145,11 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
     if cfg.model.prior != "none":  # normalise what the network learns: the correction
         with torch.no_grad():
             flat = flat - model.temporal.kinematic_prior(torch.from_numpy(tr.odometry)).numpy()
+    std = flat.std(0)
+    if cfg.train.target_norm == "shared":  # one scale: the root of the mean variance
+        std = np.full_like(std, np.sqrt(np.mean(std ** 2)))
     model.set_target_normalisation_(torch.from_numpy(flat.mean(0)),
-                                    torch.from_numpy(np.maximum(flat.std(0), 1e-2)))
+                                    torch.from_numpy(np.maximum(std, 1e-2)))
     opt = make_optimizer(model, cfg)
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.json")

@@ -371,3 +371,26 @@ def test_stop_weight_weighs_the_stopping_windows(synthetic_recording, tmp_path):
     assert abs(loss["heavy"] - loss["plain"]) > 1e-3 * loss["plain"]
     with pytest.raises(EdgetrajError, match="stop_weight must be > 0"):
         tiny_config("train.stop_weight=0")
+
+
+def test_shared_target_norm_scales_every_output_alike(synthetic_recording, tmp_path):
+    """train.target_norm = shared: one std for all 2H outputs (the loss is the MSE in metres,
+    scaled), the root of the mean of the per-output variances; per_output keeps one each."""
+    import numpy as np
+    from conftest import tiny_config
+    from safetensors.numpy import load_file
+
+    from edgetraj.errors import EdgetrajError
+    from edgetraj.train import train
+
+    std = {}
+    for norm in ("per_output", "shared"):
+        run = tmp_path / norm
+        train([synthetic_recording], run, tiny_config("train.epochs=1", f"train.target_norm={norm}"),
+              progress=False, log=lambda m: None)
+        std[norm] = load_file(str(run / "model.safetensors"))["target_std"]
+    per, shared = std["per_output"], std["shared"]
+    assert per.std() > 0.1 * per.mean()  # the far offsets spread more than the near ones
+    np.testing.assert_allclose(shared, np.sqrt(np.mean(per ** 2)), rtol=1e-5)
+    with pytest.raises(EdgetrajError, match="target_norm must be"):
+        tiny_config("train.target_norm=global")
