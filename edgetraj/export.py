@@ -154,7 +154,7 @@ def _short_prior_(temporal) -> None:
 
     import torch
 
-    if temporal.prior != "ctrv":  # cca keeps kinematic_prior's ops (its own rewrite: to do)
+    if temporal.prior != "ctrv":  # cca keeps kinematic_prior's ops (no short form of it yet)
         return
     t = temporal.offsets
     angles = torch.stack([t, t / 2], -1).flatten()  # x1, y1, x2, y2, ...
