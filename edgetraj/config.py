@@ -89,6 +89,11 @@ class TrainConfig:
     # (safety.stopping_windows; ~2 % of Level 2's windows), relative to 1 for the others: the
     # plain MSE barely sees the stops that the missed-stop rate is about. 1 = the plain MSE.
     stop_weight: float = 1.0
+    # The first epoch whose training loss uses stop_weight (1 before it). A correction to the
+    # cca prior often sits on a plateau at the start, and a stop-weighted loss, dominated by
+    # the few windows before braking that nothing predicts yet, rarely leaves it: learn the
+    # rest first. Validation is weighted in every epoch, so selection compares like with like.
+    stop_weight_from_epoch: int = 1
     # How the loss scales what the network learns (the target, or the correction to the
     # prior): "per_output" divides each of the 2H coordinates by its own std over the training
     # split, so x1 (std ~4 cm for a correction) weighs as much as x5 (~1.5 m); "shared"
@@ -216,6 +221,7 @@ def validate(cfg: Config) -> None:
          "model.standstill_speed needs model.prior = ctrv or cca (and must be >= 0)"),
         (t.select in ("val_loss", "val_ade"), "train.select must be val_loss or val_ade"),
         (t.stop_weight > 0, "train.stop_weight must be > 0"),
+        (t.stop_weight_from_epoch >= 1, "train.stop_weight_from_epoch must be >= 1"),
         (t.target_norm in ("per_output", "shared"), "train.target_norm must be per_output or shared"),
         (t.lr_schedule in ("constant", "cosine"), "train.lr_schedule must be constant or cosine"),
         (t.optimizer in ("adam", "nadam"), "train.optimizer must be adam or nadam"),

@@ -198,7 +198,7 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
                                                        rng)
             target_n = (target - model.target_mean) / model.target_std
             out_n = model.forward_shared(frames, index, odo)
-            if cfg.train.stop_weight == 1.0:
+            if cfg.train.stop_weight == 1.0 or epoch < cfg.train.stop_weight_from_epoch:
                 loss = loss_fn(out_n, target_n)
             else:  # the weighted mean of the per-window MSEs
                 wb = torch.from_numpy(weights[idx])

@@ -373,6 +373,29 @@ def test_stop_weight_weighs_the_stopping_windows(synthetic_recording, tmp_path):
         tiny_config("train.stop_weight=0")
 
 
+def test_stop_weight_from_epoch_trains_plain_until_then(synthetic_recording, tmp_path):
+    """train.stop_weight_from_epoch = 2: epoch 1 is the plain MSE run's epoch 1 exactly, epoch
+    2 weighs the stops (and differs from plain)."""
+    from conftest import tiny_config
+
+    from edgetraj.errors import EdgetrajError
+    from edgetraj.train import train
+
+    rows = {}
+    for name, extra in (("plain", ()), ("late", ("train.stop_weight=20",
+                                                 "train.stop_weight_from_epoch=2"))):
+        run = tmp_path / name
+        train([synthetic_recording], run, tiny_config("train.epochs=2", *extra),
+              progress=False, log=lambda m: None)
+        rows[name] = _metrics(run)
+    first = [float(rows[k][0]["train_loss"]) for k in ("plain", "late")]
+    second = [float(rows[k][1]["train_loss"]) for k in ("plain", "late")]
+    assert first[1] == pytest.approx(first[0], rel=1e-6)
+    assert abs(second[1] - second[0]) > 1e-3 * second[0]
+    with pytest.raises(EdgetrajError, match="stop_weight_from_epoch must be >= 1"):
+        tiny_config("train.stop_weight_from_epoch=0")
+
+
 def test_shared_target_norm_scales_every_output_alike(synthetic_recording, tmp_path):
     """train.target_norm = shared: one std for all 2H outputs (the loss is the MSE in metres,
     scaled), the root of the mean of the per-output variances; per_output keeps one each."""
