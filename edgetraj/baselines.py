@@ -69,16 +69,22 @@ def constant_turn_rate(past, t_past, offsets) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
-def constant_turn_rate_odometry(odometry, offsets) -> np.ndarray:
-    """(N, n, 2) [speed m/s, yaw rate rad/s] -> (N, H, 2): x = v sin(wt)/w, y = v (1-cos wt)/w."""
-    v = odometry[:, -1, 0, None].astype(np.float64)
-    w = odometry[:, -1, 1, None].astype(np.float64)
-    a = w * offsets[None, :]
+def _along_circle(s: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Path length s and heading change a (N, H) -> (N, H, 2) positions on the circle from
+    the origin heading +x: x = s sin(a)/a, y = s (1 - cos a)/a, with their series where a
+    is ~0 (straight driving)."""
     small = np.abs(a) < 1e-3
     a_safe = np.where(small, 1.0, a)
     sx = np.where(small, 1 - a * a / 6, np.sin(a) / a_safe)
     sy = np.where(small, a / 2, (1 - np.cos(a)) / a_safe)
-    return np.stack([v * offsets * sx, v * offsets * sy], axis=-1)
+    return np.stack([s * sx, s * sy], axis=-1)
+
+
+def constant_turn_rate_odometry(odometry, offsets) -> np.ndarray:
+    """(N, n, 2) [speed m/s, yaw rate rad/s] -> (N, H, 2): x = v sin(wt)/w, y = v (1-cos wt)/w."""
+    v = odometry[:, -1, 0, None].astype(np.float64)
+    w = odometry[:, -1, 1, None].astype(np.float64)
+    return _along_circle(v * offsets[None, :], w * offsets[None, :])
 
 
 # Below this speed (m/s) the curvature is yaw rate / CCA_MIN_SPEED: a car moving off from
@@ -98,12 +104,7 @@ def constant_curvature_acceleration_odometry(odometry, offsets, t_past=None) -> 
     t = offsets[None, :]
     tc = np.minimum(t, v / np.maximum(-acc, 1e-6))
     s = v * tc + 0.5 * acc * tc * tc
-    a = w * s / np.maximum(v, CCA_MIN_SPEED)
-    small = np.abs(a) < 1e-3
-    a_safe = np.where(small, 1.0, a)
-    sx = np.where(small, 1 - a * a / 6, np.sin(a) / a_safe)
-    sy = np.where(small, a / 2, (1 - np.cos(a)) / a_safe)
-    return np.stack([s * sx, s * sy], axis=-1)
+    return _along_circle(s, w * s / np.maximum(v, CCA_MIN_SPEED))
 
 
 # From the past positions (the paper's data, where the speed column is unreliable).

@@ -234,10 +234,17 @@ def _step_module(encoder, temporal, n: int):
 
         def forward(self, frame, state_h, state_c, odometry=None):
             # odometry: the new frame's (1, 2); with the cca prior the previous frame's and
-            # the new one's (1, 2, 2), since the acceleration needs two speeds
+            # the new one's (1, 2, 2), since the acceleration needs two speeds. The cells
+            # take the new frame's, the head's prior the (1, k, 2) sequence.
+            new, seq = odometry, odometry
+            if odometry is not None:
+                if odometry.dim() == 2:
+                    seq = odometry[:, None]
+                else:
+                    new = odometry[:, -1]
             x = self.encoder(frame)  # (1, F)
             if temporal.odometry:
-                x = torch.cat([x, odometry if odometry.dim() == 2 else odometry[:, -1]], 1)
+                x = torch.cat([x, new], 1)
             h0, c0 = torch.cat([self.zero, state_h], 1), torch.cat([self.zero, state_c], 1)
             hs, cs = [], []
             for k, cell in enumerate(getattr(self, CELLS)):
@@ -245,9 +252,7 @@ def _step_module(encoder, temporal, n: int):
                 hs.append(x)
                 cs.append(c)
             # the run that started n-1 frames ago is done; head + prior as TemporalHead.forward
-            if odometry is not None and odometry.dim() == 2:
-                odometry = odometry[:, None]
-            y = temporal.output(x[n - 1:], odometry)
+            y = temporal.output(x[n - 1:], seq)
             return y, torch.stack(hs)[:, :n - 1], torch.stack(cs)[:, :n - 1]
 
     return Step().eval()
@@ -372,6 +377,7 @@ def _chain(enc, tmp, feeds: dict[str, np.ndarray], n: int) -> np.ndarray:
 
 
 STEP_INPUTS = ["frame", "state_h", "state_c"]
+STEP_OUTPUTS = ["trajectory", "state_h_out", "state_c_out"]
 
 
 def step_odometry_frames(prior: str) -> int:
@@ -385,7 +391,6 @@ def step_odometry(odo: np.ndarray, t: int, frames: int) -> np.ndarray:
     if frames == 1:
         return odo[t:t + 1]
     return odo[[max(t - 1, 0), t]][None]
-STEP_OUTPUTS = ["trajectory", "state_h_out", "state_c_out"]
 
 
 def _step_windows(sess, feeds: dict[str, np.ndarray], n: int, shape: tuple,
