@@ -111,10 +111,11 @@ def _aggregate(runs: list[dict]) -> dict:
            # per seed too: with a few seeds, the spread says more than mean +- std
            "per_seed": [{"ade_m": r["ade_m"], "fde_m": r["fde_m"],
                          "missed_stop_rate": r["stops"]["missed_stop_rate"],
+                         "false_stop_rate": r["stops"]["false_stop_rate"],
                          "stopping_ade_m": r["stops"]["ade_m"]} for r in runs]}
     for k in METRIC_KEYS:
         agg[k], agg[k + "_std"] = _mean_std([r[k] for r in runs])
-    for k in ("missed_stop_rate", "stop_position_error_m"):
+    for k in ("missed_stop_rate", "false_stop_rate", "stop_position_error_m"):
         agg[k], agg[k + "_std"] = _mean_std([r["stops"][k] for r in runs])
     # ADE over the windows in which the ego comes to a stop (the second target)
     agg["stopping_ade_m"], agg["stopping_ade_m_std"] = _mean_std([r["stops"]["ade_m"]
@@ -135,7 +136,7 @@ def format_markdown(r: dict) -> str:
     lines = [f"Seeds per variant: {r['seeds']}; wall time {r['wall_time_s'] / 60:.1f} min; "
              f"overrides: {' '.join(r['overrides']) or 'none'}.", ""]
     head = ("| level | model | ARMSE m | AMAPE % | AED m | ADE m | FDE m | missed stops | "
-            "stopping ADE m | INT8 ADE m | params | MACs/window |")
+            "false stops | stopping ADE m | INT8 ADE m | params | MACs/window |")
     for level, lv in r["levels"].items():
         lines += [f"### {level} ({lv['test_windows']} test windows)", "", head,
                   "|" + "---|" * (head.count("|") - 1)]
@@ -148,12 +149,14 @@ def format_markdown(r: dict) -> str:
                 f"{_fmt(a['aed'], a['aed_std'])} | {_fmt(a['ade_m'], a['ade_m_std'])} | "
                 f"{_fmt(a['fde_m'], a['fde_m_std'])} | "
                 f"{_fmt(a['missed_stop_rate'], a['missed_stop_rate_std'], 2)} | "
+                f"{_fmt(a['false_stop_rate'], a['false_stop_rate_std'], 3)} | "
                 f"{_fmt(a.get('stopping_ade_m'), a.get('stopping_ade_m_std'))} | "
                 f"{_fmt(a.get('int8_ade_m'), a.get('int8_ade_m_std'))} | {params} | {macs} |")
         for name, b in lv["baselines"].items():
             lines.append(f"| {level} | {name} | {b['armse']:.3f} | {b['amape']:.1f} | "
                          f"{b['aed']:.3f} | {b['ade_m']:.3f} | {b['fde_m']:.3f} | "
                          f"{_fmt(b['stops']['missed_stop_rate'], 0, 2)} | "
+                         f"{_fmt(b['stops']['false_stop_rate'], 0, 3)} | "
                          f"{_fmt(b['stops']['ade_m'], 0)} | | | |")
         lines.append("")
     return "\n".join(lines)

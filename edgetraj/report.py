@@ -207,11 +207,12 @@ def format_safety(rep: dict) -> str:
         o, s = r["overall"], r["stops"]
         f = lambda v, p=3: "n/a" if v is None else f"{v:.{p}f}"  # noqa: E731
         return (f"| {name} | {f(o['ade_m'])} | {f(o['fde_m'])} | {s['stopping_windows']} | "
-                f"{f(s['stop_position_error_m'])} | {f(s['missed_stop_rate'], 2)} |")
+                f"{f(s['stop_position_error_m'])} | {f(s['missed_stop_rate'], 2)} | "
+                f"{f(s['false_stop_rate'])} |")
 
     lines = [f"Test split: {rep['test_windows']} windows ({', '.join(rep['data'])}).", "",
-             "| model | ADE m | FDE m | stopping windows | stop-position error m | missed-stop rate |",
-             "|---|---|---|---|---|---|", row("CNN-LSTM (FP32)", rep["fp32"])]
+             "| model | ADE m | FDE m | stopping windows | stop-position error m | missed-stop rate | "
+             "false-stop rate |", "|---|---|---|---|---|---|---|", row("CNN-LSTM (FP32)", rep["fp32"])]
     if "int8" in rep:
         lines.append(row("CNN-LSTM (INT8)", rep["int8"]))
     for name, b in rep["fp32"].get("baselines", {}).items():

@@ -10,6 +10,11 @@ For windows in which the ego comes to a stop within the horizon:
   path than the ego travels to its stop. A constant-velocity extrapolation misses every stop.
 A window counts as stopping when the ego was moving at the last past frame (faster than
 MOVING_SPEED_MS over the last past step) and the truth comes to a stop within the horizon.
+
+The other side of the same question (a model pushed to see stops may brake for nothing):
+- false stop: on windows where the ego was moving and does not stop within the horizon, the
+  prediction stops (its last step is slower than STOP_SPEED_MS) more than MISSED_STOP_M short
+  of how far the ego actually travels. The rate is over those non-stopping windows.
 """
 
 from __future__ import annotations
@@ -30,35 +35,54 @@ def _path_lengths(xy: np.ndarray) -> np.ndarray:
     return np.cumsum(np.linalg.norm(np.diff(full, axis=1), axis=-1), axis=1)
 
 
-def stopping_windows(w) -> tuple[np.ndarray, np.ndarray]:
-    """Boolean mask of windows where the ego comes to a stop, and the stop offset index."""
-    full = np.concatenate([np.zeros((len(w), 1, 2)), w.target.astype(np.float64)], axis=1)
-    dt = np.diff(np.concatenate([[0.0], w.offsets]))
-    speed = np.linalg.norm(np.diff(full, axis=1), axis=-1) / dt  # (N, H)
+def _step_speeds(xy: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(N, H, 2) positions -> (N, H) speed into each offset, m/s."""
+    full = np.concatenate([np.zeros((len(xy), 1, 2)), xy.astype(np.float64)], axis=1)
+    return np.linalg.norm(np.diff(full, axis=1), axis=-1) / np.diff(np.concatenate([[0.0], offsets]))
+
+
+def _moving(w) -> np.ndarray:
+    """The ego was moving over the last past step."""
     last_step = w.past[:, -1] - w.past[:, -2] if w.past.shape[1] > 1 else np.zeros((len(w), 2))
     last_dt = np.maximum(-w.t_past[:, -2], 1e-3) if w.past.shape[1] > 1 else np.ones(len(w))
-    moving = np.linalg.norm(last_step, axis=-1) / last_dt > MOVING_SPEED_MS
-    slow = speed < STOP_SPEED_MS
-    stops = moving & slow.any(axis=1)
+    return np.linalg.norm(last_step, axis=-1) / last_dt > MOVING_SPEED_MS
+
+
+def stopping_windows(w) -> tuple[np.ndarray, np.ndarray]:
+    """Boolean mask of windows where the ego comes to a stop, and the stop offset index."""
+    slow = _step_speeds(w.target, w.offsets) < STOP_SPEED_MS
+    stops = _moving(w) & slow.any(axis=1)
     # speed[k] is the speed into offset k; the ego stands from the position before it
     first_slow = np.argmax(slow, axis=1)
     stop_idx = np.maximum(first_slow - 1, 0)
     return stops, stop_idx
 
 
+def false_stops(pred: np.ndarray, w) -> tuple[int, np.ndarray]:
+    """Non-stopping moving windows (count) and a mask over `w` of those with a false stop."""
+    going = _moving(w) & ~(_step_speeds(w.target, w.offsets) < STOP_SPEED_MS).any(axis=1)
+    pred_stops = _step_speeds(pred, w.offsets)[:, -1] < STOP_SPEED_MS
+    short = _path_lengths(pred.astype(np.float64))[:, -1] \
+        < _path_lengths(w.target.astype(np.float64))[:, -1] - MISSED_STOP_M
+    return int(going.sum()), going & pred_stops & short
+
+
 def stop_metrics(pred: np.ndarray, w) -> dict:
     mask, k = stopping_windows(w)
     n = int(mask.sum())
+    n_going, false = false_stops(pred, w)
+    out = {"going_windows": n_going,
+           "false_stop_rate": float(false.sum() / n_going) if n_going else None}
     if n == 0:
-        return {"stopping_windows": 0, "stop_position_error_m": None, "missed_stop_rate": None,
-                "ade_m": None, "fde_m": None}
+        return out | {"stopping_windows": 0, "stop_position_error_m": None,
+                      "missed_stop_rate": None, "ade_m": None, "fde_m": None}
     idx = np.flatnonzero(mask)
     true = w.target[idx].astype(np.float64)
     p = pred[idx].astype(np.float64)
     stop_pos = true[np.arange(n), k[idx]]
     d_true = _path_lengths(true)[np.arange(n), k[idx]]
     d_pred = _path_lengths(p)[:, -1]
-    return {
+    return out | {
         "stopping_windows": n,
         "stop_position_error_m": float(np.mean(np.linalg.norm(p[:, -1] - stop_pos, axis=-1))),
         "missed_stop_rate": float(np.mean(d_pred - d_true > MISSED_STOP_M)),

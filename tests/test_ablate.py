@@ -56,7 +56,8 @@ def test_aggregate_averages_the_stopping_windows_ade_over_seeds():
 
     def run(ade, stop_ade, missed):
         return {"armse": ade, "amape": 1.0, "aed": ade, "ade_m": ade, "fde_m": 2 * ade,
-                "stops": {"missed_stop_rate": missed, "stop_position_error_m": 3.0,
+                "stops": {"missed_stop_rate": missed, "false_stop_rate": 0.01,
+                          "stop_position_error_m": 3.0,
                           "ade_m": stop_ade}}
 
     a = _aggregate([run(0.4, 1.0, 0.5), run(0.6, 2.0, 0.25)])

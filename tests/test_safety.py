@@ -44,3 +44,20 @@ def test_standing_car_is_not_a_stopping_window():
     w = _windows(np.zeros((1, 5, 2)), past, [frozenset({"stopped"})])
     assert not stopping_windows(w)[0].any()
     assert stop_metrics(np.zeros((1, 5, 2)), w)["stopping_windows"] == 0
+
+
+def test_false_stop_is_a_prediction_that_stops_short_of_a_moving_ego():
+    past = np.array([[[-4.0, 0], [-2.0, 0], [0.0, 0]]] * 3)  # 4 m/s
+    cruising = np.array([[2.0, 0], [4.0, 0], [6.0, 0], [8.0, 0], [10.0, 0]])
+    braking = np.array([[1.5, 0], [2.5, 0], [3.0, 0], [3.0, 0], [3.0, 0]])
+    w = _windows(np.stack([cruising, cruising, braking]), past, [frozenset({"cruising"})] * 3)
+    slowing = np.array([[2.0, 0], [4.0, 0], [6.0, 0], [7.0, 0], [7.6, 0]])  # short, still moving
+    pred = np.stack([braking, slowing, braking])  # window 0: brakes for nothing
+    m = stop_metrics(pred, w)
+    assert m["going_windows"] == 2 and m["false_stop_rate"] == 0.5
+    assert m["stopping_windows"] == 1 and m["missed_stop_rate"] == 0.0
+    # stopping within 2 m of where the ego ends up is not a false stop
+    near = cruising.copy()
+    near[3:] = 8.5, 0
+    assert stop_metrics(np.stack([near, cruising, braking]), w)["false_stop_rate"] == 0.0
+    assert stop_metrics(w.target.astype(float), w)["false_stop_rate"] == 0.0
