@@ -79,6 +79,12 @@ class TrainConfig:
     # a resumed run follows the same curve); "constant": lr throughout.
     lr_schedule: str = "constant"
     weight_decay: float = 1e-4
+    # Adam's weight_decay adds wd * w to the gradient, and Adam divides every gradient by its
+    # own running size: for a weight whose loss gradient is ~0 the update becomes -lr * sign(w),
+    # a shrink of ~0.06 per epoch at lr 1e-3. A correction to the cca prior starts with
+    # gradients that small, and its encoder's features were shrunk to nothing that way (the
+    # "plateau", docs/results.md). True: decoupled decay (AdamW / NAdamW), w -= lr * wd * w.
+    decoupled_weight_decay: bool = False
     patience: int = 6     # early stopping on the selection score below
     # What picks the kept checkpoint and drives early stopping: "val_loss" (MSE of the
     # normalised outputs) or "val_ade" (mean Euclidean error in metres on the val split).

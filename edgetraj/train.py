@@ -108,7 +108,8 @@ def _optimizer_from_tensors(opt, tensors: dict, meta: dict) -> None:
 
 def make_optimizer(model, cfg: Config):
     cls = {"adam": torch.optim.Adam, "nadam": torch.optim.NAdam}[cfg.train.optimizer]
-    return cls(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    return cls(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
+               decoupled_weight_decay=cfg.train.decoupled_weight_decay)
 
 
 def epoch_lr(cfg: Config, epoch: int) -> float:

@@ -291,6 +291,30 @@ def test_cosine_schedule_falls_from_lr_to_a_hundredth():
     assert epoch_lr(tiny_config("train.lr=0.01"), 4) == 0.01
 
 
+@pytest.mark.parametrize("optimizer", ["adam", "nadam"])
+def test_coupled_weight_decay_shrinks_a_weight_without_gradient_at_full_lr(optimizer):
+    """Why train.decoupled_weight_decay exists: with a zero loss gradient, Adam's L2 term is
+    normalised to a step of ~lr per update; decoupled decay takes lr * wd * w."""
+    import torch
+
+    from edgetraj.train import make_optimizer
+
+    def after_steps(decoupled: bool) -> float:
+        model = torch.nn.Module()
+        model.w = w = torch.nn.Parameter(torch.tensor([0.05]))
+        cfg = tiny_config(f"train.optimizer={optimizer}", "train.lr=0.001",
+                          "train.weight_decay=0.0001", f"train.decoupled_weight_decay={decoupled}")
+        opt = make_optimizer(model, cfg)
+        for _ in range(20):
+            opt.zero_grad()
+            (0.0 * w).sum().backward()
+            opt.step()
+        return float(w.detach())
+
+    assert after_steps(False) < 0.05 - 0.01  # ~20 * lr gone: Adam's normalised L2 step
+    assert abs(after_steps(True) - 0.05) < 1e-6  # 20 * lr * wd * w: nothing
+
+
 def test_select_on_val_ade_keeps_the_epoch_with_the_lowest_val_ade(synthetic_recording, tmp_path):
     import json
 
