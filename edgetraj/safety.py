@@ -60,7 +60,7 @@ def stopping_windows(w) -> tuple[np.ndarray, np.ndarray]:
 
 def false_stops(pred: np.ndarray, w) -> tuple[int, np.ndarray]:
     """Non-stopping moving windows (count) and a mask over `w` of those with a false stop."""
-    going = _moving(w) & ~(_step_speeds(w.target, w.offsets) < STOP_SPEED_MS).any(axis=1)
+    going = _moving(w) & ~stopping_windows(w)[0]  # moving, and the truth does not stop
     pred_stops = _step_speeds(pred, w.offsets)[:, -1] < STOP_SPEED_MS
     short = _path_lengths(pred.astype(np.float64))[:, -1] \
         < _path_lengths(w.target.astype(np.float64))[:, -1] - MISSED_STOP_M
