@@ -100,6 +100,15 @@ class TrainConfig:
     # the few windows before braking that nothing predicts yet, rarely leaves it: learn the
     # rest first. Validation is weighted in every epoch, so selection compares like with like.
     stop_weight_from_epoch: int = 1
+    # Loss weight of the offsets at which the prediction lies further from the ego than the
+    # truth (it runs on past where the ego gets to), relative to 1 for those short of it.
+    # The MSE predicts the mean of the futures a window allows; at speed with a pedestrian
+    # on a zebra ahead some 1 in 8 such approaches end in a stop within the horizon, and the
+    # mean of them runs on: a missed stop. Weighted w > 1 the loss is an expectile one: the
+    # prediction is shortened where the futures spread (a pedestrian ahead), hardly where
+    # they do not. It trades ADE on the approaches that go on for the stops (docs/results.md).
+    # 1 = the plain MSE.
+    overshoot_weight: float = 1.0
     # How the loss scales what the network learns (the target, or the correction to the
     # prior): "per_output" divides each of the 2H coordinates by its own std over the training
     # split, so x1 (std ~4 cm for a correction) weighs as much as x5 (~1.5 m); "shared"
@@ -228,6 +237,7 @@ def validate(cfg: Config) -> None:
         (t.select in ("val_loss", "val_ade"), "train.select must be val_loss or val_ade"),
         (t.stop_weight > 0, "train.stop_weight must be > 0"),
         (t.stop_weight_from_epoch >= 1, "train.stop_weight_from_epoch must be >= 1"),
+        (t.overshoot_weight > 0, "train.overshoot_weight must be > 0"),
         (t.target_norm in ("per_output", "shared"), "train.target_norm must be per_output or shared"),
         (t.lr_schedule in ("constant", "cosine"), "train.lr_schedule must be constant or cosine"),
         (t.optimizer in ("adam", "nadam"), "train.optimizer must be adam or nadam"),

@@ -174,7 +174,6 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
     rng = np.random.default_rng(cfg.train.seed)
     for _ in range(start_epoch - 1):  # keep the shuffle stream identical across a resume
         _epoch_batches(tr, cfg, rng)
-    loss_fn = torch.nn.MSELoss()
     # per-window loss weights (all 1 unless train.stop_weight says otherwise)
     weights = _stop_weights(tr, cfg.train.stop_weight).astype(np.float32)
     val_weights = _stop_weights(va, cfg.train.stop_weight)
@@ -199,11 +198,19 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
                                                        rng)
             target_n = (target - model.target_mean) / model.target_std
             out_n = model.forward_shared(frames, index, odo)
+            if cfg.train.overshoot_weight != 1.0:
+                shape = (len(idx), -1, 2)
+                per_window = window_losses(
+                    (out_n - target_n).reshape(shape),
+                    (out_n * model.target_std + model.target_mean).reshape(shape),
+                    target.reshape(shape), cfg.train.overshoot_weight)
+            else:
+                per_window = ((out_n - target_n) ** 2).mean(dim=1)
             if cfg.train.stop_weight == 1.0 or epoch < cfg.train.stop_weight_from_epoch:
-                loss = loss_fn(out_n, target_n)
-            else:  # the weighted mean of the per-window MSEs
+                loss = per_window.mean()
+            else:  # the weighted mean of the per-window losses
                 wb = torch.from_numpy(weights[idx])
-                loss = (((out_n - target_n) ** 2).mean(dim=1) * wb).sum() / wb.sum()
+                loss = (per_window * wb).sum() / wb.sum()
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -214,7 +221,8 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
         std = model.target_std.numpy().reshape(-1, 2)
         # the training objective on the val split (weighted alike, so that selection and
         # early stopping judge what the training optimises)
-        val_err = np.mean(((val_pred - va.target) / std) ** 2, axis=(1, 2))
+        val_err = window_losses((val_pred - va.target) / std, val_pred, va.target,
+                                cfg.train.overshoot_weight)
         val_loss = float(np.sum(val_err * val_weights) / np.sum(val_weights))
         val_ade = float(np.mean(np.linalg.norm(val_pred - va.target, axis=-1)))
         row = {"epoch": epoch, "train_loss": f"{train_loss:.6f}", "val_loss": f"{val_loss:.6f}",
@@ -246,6 +254,18 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
             "epochs_run": int(rows[-1]["epoch"]) if rows else 0}
     write_json(out / "run.json", run)
     return run
+
+
+def window_losses(err_n, pred, target, overshoot_weight: float = 1.0):
+    """Per-window loss (B,) from normalised errors (B, H, 2): the mean squared error, with the
+    offsets at which the prediction `pred` lies further from the ego (the origin) than the
+    truth `target` (both in metres) weighted `overshoot_weight`. Takes numpy arrays or torch
+    tensors alike, so training and validation compute the same thing."""
+    sq = err_n ** 2
+    if overshoot_weight != 1.0:
+        further = (pred ** 2).sum(-1) > (target ** 2).sum(-1)  # (B, H)
+        sq = sq * (1.0 + (overshoot_weight - 1.0) * further[..., None])
+    return sq.mean((1, 2))
 
 
 def _stop_weights(w: Windows, stop_weight: float) -> np.ndarray:

@@ -441,3 +441,50 @@ def test_shared_target_norm_scales_every_output_alike(synthetic_recording, tmp_p
     np.testing.assert_allclose(shared, np.sqrt(np.mean(per ** 2)), rtol=1e-5)
     with pytest.raises(EdgetrajError, match="target_norm must be"):
         tiny_config("train.target_norm=global")
+
+
+def test_overshoot_weight_makes_the_loss_an_expectile_one():
+    """window_losses: an offset predicted further from the ego than the truth costs
+    overshoot_weight times an equally large error short of it; numpy and torch agree; and
+    fitting one travel to futures of which 2 in 10 stop short gives the mean at weight 1 and
+    the expectile (short of the mean, toward the stops) at weight 9."""
+    import torch
+
+    from edgetraj.train import window_losses
+
+    target = np.array([[[10.0, 0.0]], [[10.0, 0.0]]])
+    pred = np.array([[[11.0, 0.0]], [[9.0, 0.0]]])  # 1 m past the truth, 1 m short of it
+    err = pred - target
+    assert window_losses(err, pred, target).tolist() == [0.5, 0.5]  # the plain MSE
+    assert window_losses(err, pred, target, 4.0).tolist() == [2.0, 0.5]
+    as_torch = window_losses(*(torch.from_numpy(a) for a in (err, pred, target)), 4.0)
+    assert as_torch.tolist() == [2.0, 0.5]
+
+    truth = torch.tensor([[[20.0, 0.0]]] * 8 + [[[10.0, 0.0]]] * 2)  # 2 in 10 stop at 10 m
+    for weight, expected in ((1.0, 18.0), (9.0, 34 / 2.6)):
+        # the expectile e solves 0.8 (20 - e) = 9 * 0.2 (e - 10)
+        travel = torch.tensor(15.0, requires_grad=True)
+        opt = torch.optim.SGD([travel], lr=0.5)
+        for _ in range(300):
+            pred_t = torch.stack([travel, torch.tensor(0.0)]).expand(10, 1, 2)
+            loss = window_losses(pred_t - truth, pred_t, truth, weight).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        assert travel.item() == pytest.approx(expected, abs=1e-3)
+
+
+def test_overshoot_weight_changes_training_and_1_is_the_plain_mse(synthetic_recording, tmp_path):
+    runs = {}
+    for name, extra in (("plain", ()), ("one", ("train.overshoot_weight=1",)),
+                        ("heavy", ("train.overshoot_weight=10",))):
+        runs[name] = tmp_path / name
+        train([synthetic_recording], runs[name], tiny_config("train.epochs=1", *extra),
+              progress=False, log=lambda m: None)
+    rows = {k: _metrics(p)[0] for k, p in runs.items()}
+    for col in ("train_loss", "val_loss"):
+        assert float(rows["one"][col]) == pytest.approx(float(rows["plain"][col]), rel=1e-6)
+        # the validation loss is weighted alike, so selection judges what training optimises
+        assert abs(float(rows["heavy"][col]) - float(rows["plain"][col])) > 1e-3 * float(rows["plain"][col])
+    with pytest.raises(EdgetrajError, match="overshoot_weight must be > 0"):
+        tiny_config("train.overshoot_weight=0")
