@@ -112,6 +112,7 @@ def _aggregate(runs: list[dict]) -> dict:
            "per_seed": [{"ade_m": r["ade_m"], "fde_m": r["fde_m"],
                          "missed_stop_rate": r["stops"]["missed_stop_rate"],
                          "false_stop_rate": r["stops"]["false_stop_rate"],
+                         "cut_short_rate": r["stops"].get("cut_short_rate"),
                          "stopping_ade_m": r["stops"]["ade_m"]} for r in runs]}
     for k in METRIC_KEYS:
         agg[k], agg[k + "_std"] = _mean_std([r[k] for r in runs])

@@ -208,11 +208,11 @@ def format_safety(rep: dict) -> str:
         f = lambda v, p=3: "n/a" if v is None else f"{v:.{p}f}"  # noqa: E731
         return (f"| {name} | {f(o['ade_m'])} | {f(o['fde_m'])} | {s['stopping_windows']} | "
                 f"{f(s['stop_position_error_m'])} | {f(s['missed_stop_rate'], 2)} | "
-                f"{f(s['false_stop_rate'])} |")
+                f"{f(s['false_stop_rate'])} | {f(s['cut_short_rate'])} |")
 
     lines = [f"Test split: {rep['test_windows']} windows ({', '.join(rep['data'])}).", "",
              "| model | ADE m | FDE m | stopping windows | stop-position error m | missed-stop rate | "
-             "false-stop rate |", "|---|---|---|---|---|---|---|", row("CNN-LSTM (FP32)", rep["fp32"])]
+             "false-stop rate | cut-short rate |", "|---|---|---|---|---|---|---|---|", row("CNN-LSTM (FP32)", rep["fp32"])]
     if "int8" in rep:
         lines.append(row("CNN-LSTM (INT8)", rep["int8"]))
     for name, b in rep["fp32"].get("baselines", {}).items():

@@ -15,6 +15,10 @@ The other side of the same question (a model pushed to see stops may brake for n
 - false stop: on windows where the ego was moving and does not stop within the horizon, the
   prediction stops (its last step is slower than STOP_SPEED_MS) more than MISSED_STOP_M short
   of how far the ego actually travels. The rate is over those non-stopping windows.
+- cut short: on the same windows, the prediction travels more than MISSED_STOP_M less than
+  the ego, whether it stops or only slows (false stops are a part of these). A cautious
+  predictor (train.overshoot_weight) shortens its paths where the futures spread without
+  always predicting a stop, so this is where it pays.
 """
 
 from __future__ import annotations
@@ -58,21 +62,30 @@ def stopping_windows(w) -> tuple[np.ndarray, np.ndarray]:
     return stops, stop_idx
 
 
-def false_stops(pred: np.ndarray, w) -> tuple[int, np.ndarray]:
-    """Non-stopping moving windows (count) and a mask over `w` of those with a false stop."""
-    going = _moving(w) & ~stopping_windows(w)[0]  # moving, and the truth does not stop
-    pred_stops = _step_speeds(pred, w.offsets)[:, -1] < STOP_SPEED_MS
+def cut_short(pred: np.ndarray, w) -> tuple[np.ndarray, np.ndarray]:
+    """Masks over `w`: the going windows (moving, and the truth does not stop), and those of
+    them whose prediction travels more than MISSED_STOP_M less than the ego."""
+    going = _moving(w) & ~stopping_windows(w)[0]
     short = _path_lengths(pred.astype(np.float64))[:, -1] \
         < _path_lengths(w.target.astype(np.float64))[:, -1] - MISSED_STOP_M
-    return int(going.sum()), going & pred_stops & short
+    return going, going & short
+
+
+def false_stops(pred: np.ndarray, w) -> tuple[int, np.ndarray]:
+    """Non-stopping moving windows (count) and a mask over `w` of those with a false stop."""
+    going, short = cut_short(pred, w)
+    pred_stops = _step_speeds(pred, w.offsets)[:, -1] < STOP_SPEED_MS
+    return int(going.sum()), short & pred_stops
 
 
 def stop_metrics(pred: np.ndarray, w) -> dict:
     mask, k = stopping_windows(w)
     n = int(mask.sum())
     n_going, false = false_stops(pred, w)
+    short = cut_short(pred, w)[1]
     out = {"going_windows": n_going,
-           "false_stop_rate": float(false.sum() / n_going) if n_going else None}
+           "false_stop_rate": float(false.sum() / n_going) if n_going else None,
+           "cut_short_rate": float(short.sum() / n_going) if n_going else None}
     if n == 0:
         return out | {"stopping_windows": 0, "stop_position_error_m": None,
                       "missed_stop_rate": None, "ade_m": None, "fde_m": None}

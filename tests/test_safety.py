@@ -55,9 +55,12 @@ def test_false_stop_is_a_prediction_that_stops_short_of_a_moving_ego():
     pred = np.stack([braking, slowing, braking])  # window 0: brakes for nothing
     m = stop_metrics(pred, w)
     assert m["going_windows"] == 2 and m["false_stop_rate"] == 0.5
+    assert m["cut_short_rate"] == 1.0  # window 1 slows 2.4 m short without stopping
     assert m["stopping_windows"] == 1 and m["missed_stop_rate"] == 0.0
     # stopping within 2 m of where the ego ends up is not a false stop
     near = cruising.copy()
     near[3:] = 8.5, 0
     assert stop_metrics(np.stack([near, cruising, braking]), w)["false_stop_rate"] == 0.0
     assert stop_metrics(w.target.astype(float), w)["false_stop_rate"] == 0.0
+    assert stop_metrics(np.stack([near, cruising, braking]), w)["cut_short_rate"] == 0.0
+    assert stop_metrics(w.target.astype(float), w)["cut_short_rate"] == 0.0
