@@ -417,8 +417,16 @@ def test_types_follow_cpu_flags_and_reduce_range_applies(exported_dir, trained_r
     q8 = [numpy_helper.to_array(t) for t in onnx.load(str(out)).graph.initializer
           if t.data_type == onnx.TensorProto.INT8 and t.dims]
     assert q8 and max(int(np.abs(a.astype(np.int32)).max()) for a in q8) <= 64
+    # and the export follows this host's flags: full 8-bit weights only where it has VNNI
     full = [numpy_helper.to_array(t) for t in
             onnx.load(str(exported_dir / "encoder.int8.onnx")).graph.initializer
+            if t.data_type == onnx.TensorProto.INT8 and t.dims]
+    host_reduces = quantize.choose_types(quantize.cpu_info())["reduce_range"]
+    assert max(int(np.abs(a.astype(np.int32)).max()) for a in full) == (64 if host_reduces else 127)
+    out = tmp_path / "enc.full.onnx"
+    quantize.quantize_model(exported_dir / "encoder.fp32.onnx", out, {"frame": frames},
+                            tmp_path / "q2", reduce_range=False)
+    full = [numpy_helper.to_array(t) for t in onnx.load(str(out)).graph.initializer
             if t.data_type == onnx.TensorProto.INT8 and t.dims]
     assert max(int(np.abs(a.astype(np.int32)).max()) for a in full) == 127
 
