@@ -71,18 +71,17 @@ def cut_short(pred: np.ndarray, w) -> tuple[np.ndarray, np.ndarray]:
     return going, going & short
 
 
-def false_stops(pred: np.ndarray, w) -> tuple[int, np.ndarray]:
-    """Non-stopping moving windows (count) and a mask over `w` of those with a false stop."""
-    going, short = cut_short(pred, w)
-    pred_stops = _step_speeds(pred, w.offsets)[:, -1] < STOP_SPEED_MS
-    return int(going.sum()), short & pred_stops
+def predicts_stop(pred: np.ndarray, w) -> np.ndarray:
+    """Mask over `w`: the prediction's last step is slower than STOP_SPEED_MS."""
+    return _step_speeds(pred, w.offsets)[:, -1] < STOP_SPEED_MS
 
 
 def stop_metrics(pred: np.ndarray, w) -> dict:
     mask, k = stopping_windows(w)
     n = int(mask.sum())
-    n_going, false = false_stops(pred, w)
-    short = cut_short(pred, w)[1]
+    going, short = cut_short(pred, w)
+    false = short & predicts_stop(pred, w)  # cut short, and stopped there
+    n_going = int(going.sum())
     out = {"going_windows": n_going,
            "false_stop_rate": float(false.sum() / n_going) if n_going else None,
            "cut_short_rate": float(short.sum() / n_going) if n_going else None}

@@ -206,13 +206,14 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
                     target.reshape(shape), cfg.train.overshoot_weight)
             else:
                 per_window = ((out_n - target_n) ** 2).mean(dim=1)
-            if cfg.train.overshoot_weight == 1.0 and (
-                    cfg.train.stop_weight == 1.0 or epoch < cfg.train.stop_weight_from_epoch):
+            stop_weighted = (cfg.train.stop_weight != 1.0
+                             and epoch >= cfg.train.stop_weight_from_epoch)
+            if cfg.train.overshoot_weight == 1.0 and not stop_weighted:
                 # the plain MSE through torch's own kernel: the mean of the per-window means
                 # is the same number rounded differently, and a seed's run must stay the
                 # run it was before the per-window losses came in (docs/results.md numbers)
                 loss = torch.nn.functional.mse_loss(out_n, target_n)
-            elif cfg.train.stop_weight == 1.0 or epoch < cfg.train.stop_weight_from_epoch:
+            elif not stop_weighted:
                 loss = per_window.mean()
             else:  # the weighted mean of the per-window losses
                 wb = torch.from_numpy(weights[idx])
