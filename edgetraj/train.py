@@ -198,14 +198,6 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
                                                        rng)
             target_n = (target - model.target_mean) / model.target_std
             out_n = model.forward_shared(frames, index, odo)
-            if cfg.train.overshoot_weight != 1.0:
-                shape = (len(idx), -1, 2)
-                per_window = window_losses(
-                    (out_n - target_n).reshape(shape),
-                    (out_n * model.target_std + model.target_mean).reshape(shape),
-                    target.reshape(shape), cfg.train.overshoot_weight)
-            else:
-                per_window = ((out_n - target_n) ** 2).mean(dim=1)
             stop_weighted = (cfg.train.stop_weight != 1.0
                              and epoch >= cfg.train.stop_weight_from_epoch)
             if cfg.train.overshoot_weight == 1.0 and not stop_weighted:
@@ -213,11 +205,20 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
                 # is the same number rounded differently, and a seed's run must stay the
                 # run it was before the per-window losses came in (docs/results.md numbers)
                 loss = torch.nn.functional.mse_loss(out_n, target_n)
-            elif not stop_weighted:
-                loss = per_window.mean()
-            else:  # the weighted mean of the per-window losses
-                wb = torch.from_numpy(weights[idx])
-                loss = (per_window * wb).sum() / wb.sum()
+            else:
+                if cfg.train.overshoot_weight != 1.0:
+                    shape = (len(idx), -1, 2)
+                    per_window = window_losses(
+                        (out_n - target_n).reshape(shape),
+                        (out_n * model.target_std + model.target_mean).reshape(shape),
+                        target.reshape(shape), cfg.train.overshoot_weight)
+                else:
+                    per_window = ((out_n - target_n) ** 2).mean(dim=1)
+                if stop_weighted:  # the weighted mean of the per-window losses
+                    wb = torch.from_numpy(weights[idx])
+                    loss = (per_window * wb).sum() / wb.sum()
+                else:
+                    loss = per_window.mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
