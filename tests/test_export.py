@@ -408,27 +408,26 @@ def test_types_follow_cpu_flags_and_reduce_range_applies(exported_dir, trained_r
     assert quantize.choose_types(amx, gemm_convs=True)["gemm_convs"] is True
     no_amx = {"machine": "x86_64", "flags": ["avx2", "avx512_vnni"]}
     assert quantize.choose_types(no_amx, gemm_convs=True)["gemm_convs"] is False
+    def max_int8_weight(path) -> int:
+        """Largest |value| over the model's int8 weight initializers (0 if it has none)."""
+        return max((int(np.abs(numpy_helper.to_array(t).astype(np.int32)).max())
+                    for t in onnx.load(str(path)).graph.initializer
+                    if t.data_type == onnx.TensorProto.INT8 and t.dims), default=0)
+
     # the no-VNNI recipe really produces 7-bit weights
     _, _, ds, w = _test_windows(trained_run)
     frames = ds.frames[w.frame_idx[:4].ravel()]
     out = tmp_path / "enc.int8.onnx"
     quantize.quantize_model(exported_dir / "encoder.fp32.onnx", out, {"frame": frames},
                             tmp_path / "q", reduce_range=True)
-    q8 = [numpy_helper.to_array(t) for t in onnx.load(str(out)).graph.initializer
-          if t.data_type == onnx.TensorProto.INT8 and t.dims]
-    assert q8 and max(int(np.abs(a.astype(np.int32)).max()) for a in q8) <= 64
+    assert 0 < max_int8_weight(out) <= 64
     # and the export follows this host's flags: full 8-bit weights only where it has VNNI
-    full = [numpy_helper.to_array(t) for t in
-            onnx.load(str(exported_dir / "encoder.int8.onnx")).graph.initializer
-            if t.data_type == onnx.TensorProto.INT8 and t.dims]
     host_reduces = quantize.choose_types(quantize.cpu_info())["reduce_range"]
-    assert max(int(np.abs(a.astype(np.int32)).max()) for a in full) == (64 if host_reduces else 127)
+    assert max_int8_weight(exported_dir / "encoder.int8.onnx") == (64 if host_reduces else 127)
     out = tmp_path / "enc.full.onnx"
     quantize.quantize_model(exported_dir / "encoder.fp32.onnx", out, {"frame": frames},
                             tmp_path / "q2", reduce_range=False)
-    full = [numpy_helper.to_array(t) for t in onnx.load(str(out)).graph.initializer
-            if t.data_type == onnx.TensorProto.INT8 and t.dims]
-    assert max(int(np.abs(a.astype(np.int32)).max()) for a in full) == 127
+    assert max_int8_weight(out) == 127
 
 
 def test_same_run_same_bytes(trained_run, tmp_path):
