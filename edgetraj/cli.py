@@ -267,17 +267,20 @@ def _config_options(f):
 @click.option("--data", "data", multiple=True, required=True, type=click.Path(),
               help="Recording folder or annotation table; repeat for several.")
 @click.option("--out", required=True, type=click.Path(), help="Run folder to write.")
+@click.option("--mine", "mine", multiple=True, type=click.Path(),
+              help="More recordings of which only the zebra-approach windows (a pedestrian "
+                   "on a crossing ahead, or a stop) are trained on; repeat for several.")
 @_config_options
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last epoch.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def train(data, out, config_path, overrides, resume, quiet):
+def train(data, out, mine, config_path, overrides, resume, quiet):
     """Train the CNN-LSTM on the recordings' train split."""
     from edgetraj.config import load_config
     from edgetraj.train import train as train_run
 
     cfg = load_config(config_path, list(overrides))
     run = train_run(list(data), out, cfg, resume=resume, progress=not quiet,
-                    log=lambda m: click.echo(m, err=True))
+                    log=lambda m: click.echo(m, err=True), mine=list(mine))
     sel = run["selected_on"]
     click.echo(f"run {out}: best epoch {run['best_epoch']} ({sel.replace('_', ' ')} "
                f"{run['best_' + sel]:.4f}), "

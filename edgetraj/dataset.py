@@ -1,4 +1,12 @@
-"""Recordings -> one in-memory data set: cached frames plus the windows over them."""
+"""Recordings -> one in-memory data set: cached frames plus the windows over them.
+
+Mined recordings (`edgetraj train --mine REC`) add training data where it is scarce: of each
+such drive only the zebra-approach windows are kept (`zebra_approach`: a pedestrian on a
+crossing ahead, or a stop within the horizon, while the ego moves), every one of them in the
+train split, and only the frames those windows read are decoded. Stops before braking are a
+few windows per drive, so this is how many drives' worth of them fit in memory and in an
+epoch; a mined drive is never evaluated on, so it must not be one of the --data drives.
+"""
 
 from __future__ import annotations
 
@@ -11,9 +19,12 @@ import numpy as np
 from edgetraj.camera import recording_camera_ahead_m
 from edgetraj.config import DataConfig
 from edgetraj.errors import EdgetrajError
-from edgetraj.frames import load_frames
+from edgetraj.frames import load_frames, read_frame
 from edgetraj.recording import load_recording
-from edgetraj.windows import SPLIT_NAMES, Windows, concat_windows, make_windows
+from edgetraj.safety import stopping_windows
+from edgetraj.windows import SPLIT_NAMES, TRAIN, Windows, concat_windows, make_windows
+
+MINE_MIN_SPEED_MS = 1.0  # a mined window's ego moves at its last frame (standing is plenty)
 
 
 @dataclass
@@ -31,19 +42,34 @@ def table_hash(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def load_dataset(paths, cfg: DataConfig, progress: bool = False, with_frames: bool = True) -> Dataset:
+def zebra_approach(w: Windows) -> np.ndarray:
+    """Mask of the windows a mined drive contributes: the ego moves at the last frame, and a
+    pedestrian is on a crossing ahead or the ego stops within the horizon. The look-alikes
+    (a pedestrian ahead, no stop yet) come along: they teach when not to brake."""
+    ped = np.array(["ped_on_crossing_ahead" in t for t in w.tags], dtype=bool)
+    return (ped | stopping_windows(w)[0]) & (w.odometry[:, -1, 0] > MINE_MIN_SPEED_MS)
+
+
+def _check_images(rec) -> None:
+    missing = rec.missing_images()
+    if missing:
+        raise EdgetrajError(
+            f"{rec.image_path(missing[0])} (row {missing[0]}): image not found"
+            + (f" ({len(missing)} of {len(rec)} images missing)" if len(missing) > 1 else ""))
+
+
+def load_dataset(paths, cfg: DataConfig, progress: bool = False, with_frames: bool = True,
+                 mine=()) -> Dataset:
     if not paths:
         raise EdgetrajError("no recording given (use --data REC)")
+    tables = set()
     frames, parts, offsets, sources, total = [], [], [], [], 0
     for p in paths:
         rec = load_recording(p)
+        tables.add(rec.table_path.resolve())
         w = make_windows(rec, cfg)
         if with_frames:
-            missing = rec.missing_images()
-            if missing:
-                raise EdgetrajError(
-                    f"{rec.image_path(missing[0])} (row {missing[0]}): image not found"
-                    + (f" ({len(missing)} of {len(rec)} images missing)" if len(missing) > 1 else ""))
+            _check_images(rec)
             frames.append(load_frames(rec, cfg.image_width, cfg.image_height, progress=progress))
         parts.append(w)
         offsets.append(total)
@@ -51,6 +77,31 @@ def load_dataset(paths, cfg: DataConfig, progress: bool = False, with_frames: bo
         sources.append({"table": str(rec.table_path), "frames": len(rec),
                         "windows": len(w), "sha256": table_hash(rec.table_path),
                         "camera_ahead_m": recording_camera_ahead_m(rec.root)})
+    for p in mine:
+        rec = load_recording(p)
+        if rec.table_path.resolve() in tables:  # its test windows would be trained on
+            raise EdgetrajError(f"--mine {p}: also given as --data (a mined drive is all "
+                                "training data; mine other drives)")
+        tables.add(rec.table_path.resolve())
+        w = make_windows(rec, cfg)
+        w = w.select(zebra_approach(w))
+        # keep only the frames the kept windows read, renumbered 0..U-1
+        rows, inverse = np.unique(w.frame_idx, return_inverse=True)
+        w.frame_idx = inverse.reshape(w.frame_idx.shape)
+        w.split = np.full(len(w), TRAIN, dtype=w.split.dtype)
+        if with_frames:
+            _check_images(rec)
+            out = np.empty((len(rows), cfg.image_height, cfg.image_width, 3), np.uint8)
+            for j, i in enumerate(rows):
+                out[j] = read_frame(rec.image_path(int(i)), cfg.image_width, cfg.image_height,
+                                    row=int(i))
+            frames.append(out)
+        parts.append(w)
+        offsets.append(total)
+        total += len(rows)
+        sources.append({"table": str(rec.table_path), "frames": len(rows),
+                        "windows": len(w), "sha256": table_hash(rec.table_path),
+                        "camera_ahead_m": recording_camera_ahead_m(rec.root), "mined": True})
     aheads = {s["camera_ahead_m"] for s in sources}
     if len(aheads) > 1:  # one model sees one camera: mixing them would blur what it learns
         raise EdgetrajError("--data: the recordings come from different cameras (camera_ahead_m "

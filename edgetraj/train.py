@@ -122,8 +122,10 @@ def epoch_lr(cfg: Config, epoch: int) -> float:
 
 
 def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
-          progress: bool = True, log=print) -> dict:
-    """Train a model on the recordings' train split; returns the run summary (run.json)."""
+          progress: bool = True, log=print, mine=()) -> dict:
+    """Train a model on the recordings' train split; returns the run summary (run.json).
+    `mine`: more recordings, of which only the zebra-approach windows are trained on
+    (edgetraj.dataset.zebra_approach)."""
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not resume:
         raise EdgetrajError(f"{out}: run folder is not empty (pass --resume to continue it, "
@@ -136,7 +138,7 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
             cfg = saved  # a resumed run continues with the config it started with
             log(f"resuming with the run's own config ({out / 'config.json'})")
     set_determinism(cfg.train.seed, cfg.train.threads)
-    ds = load_dataset(data_paths, cfg.data, progress=progress)
+    ds = load_dataset(data_paths, cfg.data, progress=progress, mine=mine)
     tr, va = ds.split("train"), ds.split("val")
     if len(tr) < 2 or len(va) < 1:
         raise EdgetrajError(f"too few windows to train: {len(tr)} train, {len(va)} val "
