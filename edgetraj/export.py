@@ -320,17 +320,21 @@ def drop_zero_lstm_states(model) -> int:
 
 # ---- data ---------------------------------------------------------------------------------
 
-def _data_paths(run: Path, run_meta: dict, calib_data) -> list[Path]:
+def _data_paths(run: Path, run_meta: dict, calib_data) -> tuple[list[Path], list[Path]]:
+    """The recordings to calibrate and check on, and the run's mined ones (train --mine:
+    loaded as mined again, their zebra-approach windows only, and never tested on)."""
     if calib_data:
         paths = [calib_data] if isinstance(calib_data, (str, os.PathLike)) else list(calib_data)
-        return [Path(p) for p in paths]
-    tables = [s.get("table") for s in run_meta.get("sources", [])]
+        return [Path(p) for p in paths], []
+    sources = run_meta.get("sources", [])
+    tables = [s.get("table") for s in sources]
     if not tables:
         raise EdgetrajError(f"{run / 'run.json'}: no data sources recorded; pass --calib-data REC")
     missing = [t for t in tables if not Path(t).is_file()]
     if missing:
         raise EdgetrajError(f"{missing[0]}: the run's recording is gone; pass --calib-data REC")
-    return [Path(t) for t in tables]
+    return ([Path(s["table"]) for s in sources if not s.get("mined")],
+            [Path(s["table"]) for s in sources if s.get("mined")])
 
 
 def _check_frame_size(paths: list[Path]) -> None:
@@ -473,10 +477,11 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
     net, cfg, run_meta = load_run(run)
     d = cfg.data
     n, horizon, odo = d.n_past, d.horizon, cfg.model.odometry
-    paths = _data_paths(run, run_meta, calib_data)
-    _check_frame_size(paths)
-    say(f"loading frames of {len(paths)} recording(s)")
-    ds = load_dataset(paths, d)
+    paths, mined = _data_paths(run, run_meta, calib_data)
+    _check_frame_size(paths + mined)
+    say(f"loading frames of {len(paths)} recording(s)"
+        + (f" and the mined windows of {len(mined)}" if mined else ""))
+    ds = load_dataset(paths, d, mine=mined)
     # the camera the model learnt from; calibration and the accuracy check need its frames
     camera = float((run_meta.get("sources") or [{}])[0].get("camera_ahead_m", 0.0))
     if abs(ds.camera_ahead_m - camera) > 1e-9:
@@ -499,7 +504,7 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
         "status": "ok", "failure": None, "edgetraj_version": __version__,
         "versions": _versions(), "opset": OPSET, "run": str(run),
         "run_best_epoch": run_meta.get("best_epoch"), "config": cfg_dict,
-        "data": {"recordings": [str(p) for p in paths],
+        "data": {"recordings": [str(p) for p in paths], "mined": [str(p) for p in mined],
                  "sha256": [s["sha256"] for s in ds.sources],
                  "windows": {"train": len(train_w), "test": len(test_w)}},
         "session": describe_options(threads),

@@ -71,3 +71,19 @@ def test_cli_train_with_mine_records_it_and_refuses_a_data_drive(synthetic_recor
     assert r.exit_code == 2
     assert "--mine" in r.output and "also given as --data" in r.output
     assert "Traceback" not in r.output and not (tmp_path / "run2").exists()
+
+
+def test_export_loads_a_mined_drive_as_mined(synthetic_recording, tmp_path):
+    """Calibration and the INT8 check read the run's recordings again: a mined drive must
+    come back as mined (zebra-approach windows only), not as a whole drive tested on."""
+    from edgetraj.export import _data_paths
+    from edgetraj.train import train
+
+    other = write_synthetic_recording(tmp_path / "other", n_frames=80, seed=1)
+    run = tmp_path / "run"
+    meta = train([synthetic_recording], run, tiny_config("train.epochs=1"), progress=False,
+                 log=lambda m: None, mine=[other])
+    data, mined = _data_paths(run, meta, None)  # table paths, as run.json records them
+    assert [p.parent.resolve() for p in data] == [synthetic_recording.resolve()]
+    assert [p.resolve() for p in mined] == [other.resolve()]
+    assert _data_paths(run, meta, [other]) == ([other], [])  # --calib-data: as given
