@@ -50,6 +50,13 @@ def zebra_approach(w: Windows) -> np.ndarray:
     return (ped | stopping_windows(w)[0]) & (w.odometry[:, -1, 0] > MINE_MIN_SPEED_MS)
 
 
+def _source(rec, frames: int, windows: int) -> dict:
+    """What run.json records of a recording (its table, what was used of it, its hash)."""
+    return {"table": str(rec.table_path), "frames": frames, "windows": windows,
+            "sha256": table_hash(rec.table_path),
+            "camera_ahead_m": recording_camera_ahead_m(rec.root)}
+
+
 def _check_images(rec) -> None:
     missing = rec.missing_images()
     if missing:
@@ -74,9 +81,7 @@ def load_dataset(paths, cfg: DataConfig, progress: bool = False, with_frames: bo
         parts.append(w)
         offsets.append(total)
         total += len(rec)
-        sources.append({"table": str(rec.table_path), "frames": len(rec),
-                        "windows": len(w), "sha256": table_hash(rec.table_path),
-                        "camera_ahead_m": recording_camera_ahead_m(rec.root)})
+        sources.append(_source(rec, len(rec), len(w)))
     for p in mine:
         rec = load_recording(p)
         if rec.table_path.resolve() in tables:  # its test windows would be trained on
@@ -99,9 +104,7 @@ def load_dataset(paths, cfg: DataConfig, progress: bool = False, with_frames: bo
         parts.append(w)
         offsets.append(total)
         total += len(rows)
-        sources.append({"table": str(rec.table_path), "frames": len(rows),
-                        "windows": len(w), "sha256": table_hash(rec.table_path),
-                        "camera_ahead_m": recording_camera_ahead_m(rec.root), "mined": True})
+        sources.append(_source(rec, len(rows), len(w)) | {"mined": True})
     aheads = {s["camera_ahead_m"] for s in sources}
     if len(aheads) > 1:  # one model sees one camera: mixing them would blur what it learns
         raise EdgetrajError("--data: the recordings come from different cameras (camera_ahead_m "
