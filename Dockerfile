@@ -72,7 +72,7 @@ RUN useradd --no-log-init --create-home --uid 10001 --user-group edgetraj \
 COPY --from=build /opt/edgetraj /opt/edgetraj
 # The core must work without torch; fail the build if anything pulled it in.
 RUN ! /opt/edgetraj/bin/python -c "import torch" 2>/dev/null \
- && /opt/edgetraj/bin/python -c "import edgetraj.runtime.predictor, edgetraj.predict"
+ && /opt/edgetraj/bin/python -c "import edgetraj.runtime.predictor, edgetraj.runtime.predict"
 USER 10001:10001
 WORKDIR /work
 ENTRYPOINT ["edgetraj"]

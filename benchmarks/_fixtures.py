@@ -1,13 +1,12 @@
 """Shared set-up of the benchmark scripts: a fresh recording, run and export, in seconds.
 
-The recording is the test suite's synthetic drive (tests/conftest.py), so the benchmarks need
+The recording is the test suite's synthetic drive (edgetraj/testing.py), so the benchmarks need
 no downloaded data; the model is the default architecture (the one that ships), trained only
 briefly: latency does not depend on how well a model is trained.
 """
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -18,18 +17,15 @@ QUICK_TRAIN = ["train.epochs=1", "train.batch_size=16"]
 
 
 def synthetic_recording(out: Path, n_frames: int = 80) -> Path:
-    sys.path.insert(0, str(ROOT))
-    try:
-        from tests.conftest import write_synthetic_recording
-    finally:
-        sys.path.remove(str(ROOT))
+    from edgetraj.testing import write_synthetic_recording
+
     return write_synthetic_recording(out, n_frames=n_frames, seed=0)
 
 
 def fresh_run(work: Path, recording: Path, overrides: list[str] | None = None) -> tuple[Path, dict]:
     """Train a run folder; returns (run, figures: seconds, windows, windows per second)."""
     from edgetraj.config import load_config
-    from edgetraj.train import train
+    from edgetraj.train.loop import train
 
     run = work / "run"
     cfg = load_config(None, QUICK_TRAIN + list(overrides or []))
@@ -40,7 +36,7 @@ def fresh_run(work: Path, recording: Path, overrides: list[str] | None = None) -
 
 
 def fresh_export(run: Path, out: Path, streaming: bool = True) -> dict:
-    from edgetraj.export import export_run
+    from edgetraj.export.pipeline import export_run
 
     return export_run(run, out, int8=True, streaming=streaming, calib_samples=16)
 

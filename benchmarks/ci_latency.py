@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/ci_latency.py [--runs 300] [--attempts 3] [--max-ratio 1.0]
 
 Trains the default architecture for one epoch on the synthetic recording, exports FP32 and
-INT8 (`edgetraj.export.export_run`), then runs both interleaved on 2 pinned cores and prints
+INT8 (`edgetraj.export.pipeline.export_run`), then runs both interleaved on 2 pinned cores and prints
 the table. The verdict is the median over rounds of INT8 time / FP32 time in the same round,
 which shrugs off drift and outliers on a shared machine; if it is not below --max-ratio the
 bench is repeated (up to --attempts) before failing with exit code 1. Set-up problems exit 2.
@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=None, help="keep the artefacts here")
     args = ap.parse_args(argv)
 
-    from edgetraj.bench import format_table, run_bench
+    from edgetraj.bench.harness import format_table, run_bench
     from edgetraj.errors import EdgetrajError
 
     t0 = time.perf_counter()

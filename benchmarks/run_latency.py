@@ -4,7 +4,7 @@
 
 1. trains the default architecture briefly on the synthetic recording (or uses --run/--data),
    recording the training throughput;
-2. exports FP32 + INT8 window and streaming models (`edgetraj.export.export_run`);
+2. exports FP32 + INT8 window and streaming models (`edgetraj.export.pipeline.export_run`);
 3. runs, interleaved round by round on 2 pinned cores with real frames of the recording:
    ORT FP32, ORT INT8, OpenVINO on the same FP32 ONNX (extra `bench`; skipped with a note
    where it is not installed), streaming FP32 and INT8 (one new frame), torch eager FP32;
@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import os  # noqa: E402
 
 # Before anything imports torch (training does): libgomp's spinning workers would otherwise
-# slow torch and the runtime timed after it in each interleaved round (see bench.torch_runner).
+# slow torch and the runtime timed after it in each interleaved round (see train/torch_bench.py).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import _fixtures  # noqa: E402
@@ -144,7 +144,7 @@ def pair_goal_passes(e: Path, rec: Path, threads: int, warmup: int, runs: int,
                      repeats: int) -> list[dict]:
     """PAIR_GOALS, each as its two models alone, interleaved, `repeats` times per spinning
     setting: the ratio of p50s and the median of per-round ratios of every repeat."""
-    from edgetraj.bench import run_bench
+    from edgetraj.bench.harness import run_bench
 
     out = []
     for label, what, limit in PAIR_GOALS:
@@ -214,7 +214,7 @@ def pair_goal_lines(goals: list[dict]) -> list[str]:
 
 
 def markdown(report: dict) -> str:
-    from edgetraj.bench import format_markdown
+    from edgetraj.bench.harness import format_markdown
 
     r = report["bench"]
     lines = [
@@ -324,7 +324,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from edgetraj import __version__
-    from edgetraj.bench import format_table, run_bench
+    from edgetraj.bench.harness import format_table, run_bench
+    from edgetraj.train.torch_bench import torch_runner_for
 
     command = "python benchmarks/run_latency.py " + " ".join(shlex.quote(a) for a in
                                                              (argv or sys.argv[1:]))
@@ -348,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
                       openvino=[e / "model.fp32.onnx"],
                       streaming=[(e / "encoder.fp32.onnx", e / "temporal.fp32.onnx"),
                                  (e / "encoder.int8.onnx", e / "temporal.int8.onnx")],
-                      torch_run=run, progress=True)
+                      extra=[torch_runner_for(run)], progress=True)
         print(format_table(r), flush=True)
         print("run_latency: the ORT models again with spinning on ...", file=sys.stderr,
               flush=True)

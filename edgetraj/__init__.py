@@ -6,8 +6,8 @@ Importing this package never imports torch: the deployment image ships without i
 
 __version__ = "0.1.0"
 
+from edgetraj.data.recording import Recording, load_recording  # noqa: E402
 from edgetraj.errors import EdgetrajError  # noqa: E402
-from edgetraj.recording import Recording, load_recording  # noqa: E402
 
 __all__ = ["__version__", "EdgetrajError", "Recording", "load_recording", "Predictor"]
 

@@ -43,7 +43,7 @@ def _echo_json(obj) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 def inspect(recording, as_json):
     """Summarise a recording and list every problem found, with its row."""
-    from edgetraj.inspect_recording import format_report, inspect_recording
+    from edgetraj.data.inspect_recording import format_report, inspect_recording
 
     report = inspect_recording(recording)
     if as_json:
@@ -81,13 +81,18 @@ def inspect(recording, as_json):
 def bench(models, threads, warmup, runs, batch, streaming, torch_run, openvino, data, spinning,
           as_json, markdown, quiet):
     """Latency of ONNX models on pinned cores, interleaved run by run, side by side."""
-    from edgetraj.bench import format_markdown, format_table, run_bench
+    from edgetraj.bench.harness import format_markdown, format_table, run_bench
 
     if as_json and markdown:
         raise EdgetrajError("--json and --markdown: choose one")
     n = len(models) + len(streaming) + len(openvino) + (torch_run is not None)
+    extra = []
+    if torch_run is not None:
+        from edgetraj.train.torch_bench import torch_runner_for
+
+        extra.append(torch_runner_for(torch_run))
     r = run_bench(list(models), threads=threads, warmup=warmup, runs=runs, batch=batch,
-                  streaming=[tuple(p) for p in streaming], torch_run=torch_run, data=data,
+                  streaming=[tuple(p) for p in streaming], extra=extra, data=data,
                   progress=not quiet and (warmup + runs) * max(n, 1) >= 2000,
                   openvino=list(openvino), spinning={"auto": None, "on": True,
                                                      "off": False}[spinning])
@@ -172,7 +177,7 @@ def budget_cmd(model, device, fps, batch, dims, as_json, per_layer, streaming, a
 def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
            max_ade_increase, streaming, lstm, fc, gemm_convs, as_json):
     """ONNX export (FP32, optional INT8) with parity checks and the INT8 accuracy gate."""
-    from edgetraj.export import export_run, format_report
+    from edgetraj.export.pipeline import export_run, format_report
 
     r = export_run(run, out, int8=int8, calib_data=calib_data, calib_samples=calib_samples,
                    calibration=calibration, per_channel=per_channel,
@@ -200,7 +205,7 @@ def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def predict(model, streaming, data, out, video, every, fps, threads, overwrite, as_json):
     """Predict the ego's future path on every frame of a recording (torch-free runtime)."""
-    from edgetraj.predict import format_result, predict_recording
+    from edgetraj.runtime.predict import format_result, predict_recording
 
     if bool(model) == bool(streaming):
         raise EdgetrajError("predict: give either --model MODEL.onnx or --streaming ENCODER TEMPORAL")
@@ -276,7 +281,7 @@ def _config_options(f):
 def train(data, out, mine, config_path, overrides, resume, quiet):
     """Train the CNN-LSTM on the recordings' train split."""
     from edgetraj.config import load_config
-    from edgetraj.train import train as train_run
+    from edgetraj.train.loop import train as train_run
 
     cfg = load_config(config_path, list(overrides))
     run = train_run(list(data), out, cfg, resume=resume, progress=not quiet,
@@ -296,7 +301,8 @@ def train(data, out, mine, config_path, overrides, resume, quiet):
 @click.option("--json", "as_json", is_flag=True)
 def evaluate(run, data, split, plot, as_json):
     """ARMSE, AMAPE, AED, ADE, FDE on a split, beside the kinematic baselines."""
-    from edgetraj.evaluate import evaluate_run, format_evaluation
+    from edgetraj.eval.evaluate import format_evaluation
+    from edgetraj.train.run_eval import evaluate_run
 
     r = evaluate_run(run, list(data), split, plot=plot)
     click.echo(json.dumps(r, indent=2) if as_json else format_evaluation(r))
@@ -316,7 +322,7 @@ def ablate(data, lstm_layers, seeds, out, config_path, overrides, quick, no_int8
     """The paper's Table 3: LSTM depth x level, several seeds, FP32 and INT8."""
     from pathlib import Path
 
-    from edgetraj.ablate import QUICK, run_ablation
+    from edgetraj.train.ablate import QUICK, run_ablation
 
     try:
         depths = tuple(int(d) for d in lstm_layers.split(",") if d.strip())
@@ -333,7 +339,7 @@ def ablate(data, lstm_layers, seeds, out, config_path, overrides, quick, no_int8
         name = Path(d).name if Path(d).is_dir() else Path(d).parent.name
         levels[name if name not in levels else f"{name}-{len(levels)}"] = [d]
     r = run_ablation(levels, out, depths, seeds, overrides, int8=not no_int8)
-    from edgetraj.ablate import format_markdown
+    from edgetraj.train.ablate import format_markdown
 
     click.echo(format_markdown(r))
     click.echo(f"wrote {Path(out) / 'ablation.md'}, ablation.json, ablation.png")
@@ -348,7 +354,8 @@ def report(run, data, int8_model, out):
     """Safety metrics per scenario tag and the results figures for one run."""
     from pathlib import Path
 
-    from edgetraj.report import format_safety, make_report
+    from edgetraj.eval.report import format_safety
+    from edgetraj.train.run_eval import make_report
 
     rep = make_report(run, list(data), out, int8_model)
     click.echo(format_safety(rep))

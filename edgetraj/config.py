@@ -92,7 +92,7 @@ class TrainConfig:
     # checkpoints that are worse on average ADE (docs/results.md).
     select: str = "val_loss"
     # Loss weight of the training windows in which the ego comes to a stop within the horizon
-    # (safety.stopping_windows; ~2 % of Level 2's windows), relative to 1 for the others: the
+    # (data/stops.py; ~2 % of Level 2's windows), relative to 1 for the others: the
     # plain MSE barely sees the stops that the missed-stop rate is about. 1 = the plain MSE.
     stop_weight: float = 1.0
     # The first epoch whose training loss uses stop_weight (1 before it). A correction to the

@@ -22,11 +22,11 @@ def main() -> None:
     ap.add_argument("--speed", type=float, default=0.1)
     args = ap.parse_args()
 
-    from edgetraj import metrics
-    from edgetraj.baselines import constant_turn_rate_odometry
-    from edgetraj.dataset import load_dataset
-    from edgetraj.safety import stop_metrics
-    from edgetraj.train import load_run, predict
+    from edgetraj.data.dataset import load_dataset
+    from edgetraj.eval import metrics
+    from edgetraj.eval.baselines import constant_turn_rate_odometry
+    from edgetraj.eval.safety import stop_metrics
+    from edgetraj.train.loop import load_run, predict
 
     ds = w = None
     for run in args.runs:

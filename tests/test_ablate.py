@@ -41,7 +41,7 @@ def test_ablation_int8_column(trained_run, synthetic_recording, tmp_path):
     """One variant, one seed, through export: INT8 metrics and the MAC count are filled in."""
     from conftest import TINY_OVERRIDES
 
-    from edgetraj.ablate import run_ablation
+    from edgetraj.train.ablate import run_ablation
 
     r = run_ablation({"syn": [synthetic_recording]}, tmp_path / "abl", lstm_layers=(1,),
                      seeds=1, overrides=TINY_OVERRIDES + ["train.epochs=1"], progress=False)
@@ -52,7 +52,7 @@ def test_ablation_int8_column(trained_run, synthetic_recording, tmp_path):
 
 
 def test_aggregate_averages_the_stopping_windows_ade_over_seeds():
-    from edgetraj.ablate import _aggregate
+    from edgetraj.train.ablate import _aggregate
 
     def run(ade, stop_ade, missed):
         return {"armse": ade, "amape": 1.0, "aed": ade, "ade_m": ade, "fde_m": 2 * ade,

@@ -18,7 +18,7 @@ import pytest
 from click.testing import CliRunner
 from onnx import TensorProto, helper
 
-from edgetraj.bench import (
+from edgetraj.bench.harness import (
     InputPool,
     Runner,
     format_markdown,
@@ -159,7 +159,7 @@ def test_step_model_is_timed_as_one_push_with_its_state_fed_back(models):
     with pytest.raises(EdgetrajError, match="batch fixed at 1"):
         run_bench([models["step.int8"]], batch=2, **FAST)
     # the runner really feeds the state back: the trajectory changes with the frames' past
-    from edgetraj.bench import step_runner
+    from edgetraj.bench.harness import step_runner
     from edgetraj.runtime.session import make_session
 
     pool = InputPool(1)
@@ -202,8 +202,8 @@ def test_result_keys_and_environment(models):
 
 
 def test_real_frames_from_a_recording(models, synthetic_recording):
-    from edgetraj.frames import load_frames
-    from edgetraj.recording import load_recording
+    from edgetraj.data.frames import load_frames
+    from edgetraj.data.recording import load_recording
 
     pool = InputPool(batch=2, data=synthetic_recording)
     wins = pool.windows((2, 3, 48, 64, 3))
@@ -336,7 +336,10 @@ def test_bench_never_imports_torch(models):
 
 
 def test_torch_eager_baseline_runs_beside_onnx(models, trained_run):
-    r = run_bench([models["model.fp32"]], torch_run=trained_run, threads=1, **FAST)
+    from edgetraj.train.torch_bench import torch_runner_for
+
+    r = run_bench([models["model.fp32"]], extra=[torch_runner_for(trained_run)], threads=1,
+                  **FAST)
     t = r["models"][-1]
     assert t["kind"] == "torch" and t["runs"] == FAST["runs"]
     assert t["input_shape"] == r["models"][0]["input_shape"]

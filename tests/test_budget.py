@@ -13,7 +13,6 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-import onnx
 import pytest
 from click.testing import CliRunner
 from onnx import TensorProto, helper, numpy_helper
@@ -28,22 +27,13 @@ from edgetraj.budget import (
 )
 from edgetraj.cli import cli
 from edgetraj.errors import EdgetrajError
+from edgetraj.testing import random_weight, save_graph
 
 F = TensorProto.FLOAT
 
 
-def _save(path: Path, nodes, inputs, outputs, inits=(), opset=17, domains=()) -> Path:
-    graph = helper.make_graph(nodes, "g", inputs, outputs, list(inits))
-    ops = [helper.make_opsetid("", opset)] + [helper.make_opsetid(d, 1) for d in domains]
-    model = helper.make_model(graph, opset_imports=ops)
-    model.ir_version = 8
-    onnx.save(model, str(path))
-    return path
-
-
-def _w(name, *shape, seed=0):
-    return numpy_helper.from_array(
-        np.random.default_rng(seed).standard_normal(shape).astype(np.float32), name)
+_save = save_graph
+_w = random_weight
 
 
 def conv_model(path: Path, batch="N", hw=16, cin=3, cout=8, k=3, stride=1, groups=1) -> Path:

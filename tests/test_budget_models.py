@@ -398,7 +398,7 @@ def test_qoperator_matmul_on_3d_input(tmp_path):
     assert c.params == sum(p.numel() for p in net.parameters())
 
 
-# --- our own CNN-LSTM (edgetraj.model) ---------------------------------------------------------
+# --- our own CNN-LSTM (edgetraj.train.model) ---------------------------------------------------------
 
 def trajectorynet_formula(cfg) -> dict[str, int]:
     """The hand formula sheet for TrajectoryNet, from its config alone."""
@@ -428,7 +428,7 @@ def trajectorynet_formula(cfg) -> dict[str, int]:
 
 def test_trajectorynet_default_matches_formula_sheet_and_torch(tmp_path):
     from edgetraj.config import Config
-    from edgetraj.model import TrajectoryNet
+    from edgetraj.train.model import TrajectoryNet
 
     cfg = Config()
     torch.manual_seed(0)

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from conftest import write_synthetic_recording
 
-from edgetraj.camera import PX_PER_M, ego_to_pixel, recording_camera_ahead_m
 from edgetraj.config import DataConfig
-from edgetraj.dataset import load_dataset
+from edgetraj.data.camera import PX_PER_M, ego_to_pixel, recording_camera_ahead_m
+from edgetraj.data.dataset import load_dataset
 from edgetraj.errors import EdgetrajError
-from edgetraj.overlay import PREDICTED, compose
+from edgetraj.runtime.overlay import PREDICTED, compose
 
 
 def _with_camera(folder, ahead):
@@ -59,9 +59,9 @@ def test_one_data_set_one_camera(tmp_path):
 
 def test_models_carry_their_camera_and_refuse_frames_of_another(exported_dir, trained_run,
                                                                 recording_copy, tmp_path):
-    from edgetraj.export import export_run
-    from edgetraj.onnx_metadata import read_metadata
-    from edgetraj.predict import predict_recording
+    from edgetraj.export.pipeline import export_run
+    from edgetraj.runtime.onnx_metadata import read_metadata
+    from edgetraj.runtime.predict import predict_recording
 
     model = exported_dir / "model.int8.onnx"
     assert read_metadata(model)["edgetraj.camera_ahead_m"] == 0.0

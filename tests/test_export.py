@@ -22,8 +22,8 @@ def _session(path):
 
 
 def _test_windows(run):
-    from edgetraj.dataset import load_dataset
-    from edgetraj.train import load_run
+    from edgetraj.data.dataset import load_dataset
+    from edgetraj.train.loop import load_run
 
     model, cfg, meta = load_run(run)
     ds = load_dataset([meta["sources"][0]["table"]], cfg.data)
@@ -155,8 +155,8 @@ def test_step_model_equals_window_fp32_on_a_stream(exported_dir, trained_run):
 
 
 def test_metadata(exported_dir, trained_run):
-    from edgetraj.onnx_metadata import read_metadata
-    from edgetraj.train import load_run
+    from edgetraj.runtime.onnx_metadata import read_metadata
+    from edgetraj.train.loop import load_run
 
     _, cfg, _ = load_run(trained_run)
     for m, kind in zip(MODELS, ("window", "encoder", "temporal", "step"), strict=True):
@@ -181,14 +181,14 @@ def test_metadata(exported_dir, trained_run):
 
 
 def test_read_metadata_is_torch_free(exported_dir):
-    code = ("import sys; from edgetraj.onnx_metadata import read_metadata; "
+    code = ("import sys; from edgetraj.runtime.onnx_metadata import read_metadata; "
             f"m = read_metadata({str(exported_dir / 'model.int8.onnx')!r}); "
             "assert m['edgetraj.n_past'] == 3; assert 'torch' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_read_metadata_errors(tmp_path):
-    from edgetraj.onnx_metadata import read_metadata
+    from edgetraj.runtime.onnx_metadata import read_metadata
 
     with pytest.raises(EdgetrajError, match="not found"):
         read_metadata(tmp_path / "nope.onnx")
@@ -219,7 +219,7 @@ def test_gate_fails_keeps_files_and_exits_1(trained_run, tmp_path):
     r = json.loads((out / "export.json").read_text())
     assert r["status"] == "failed" and not r["accuracy"]["passed"]
     assert r["accuracy"]["max_ade_increase_rel"] == -1
-    from edgetraj import quantize  # --gemm-convs reaches the recipe (applied where AMX is)
+    from edgetraj.export import quantize  # --gemm-convs reaches the recipe (where AMX is)
 
     want = quantize.choose_types(quantize.cpu_info(), gemm_convs=True)["gemm_convs"]
     assert r["quantization"]["gemm_path_convs"]["applied"] is want
@@ -229,8 +229,8 @@ def test_gate_fails_keeps_files_and_exits_1(trained_run, tmp_path):
 
 
 def test_interrupted_export_leaves_previous_artefacts(trained_run, tmp_path, monkeypatch):
-    from edgetraj import quantize
-    from edgetraj.export import export_run
+    from edgetraj.export import quantize
+    from edgetraj.export.pipeline import export_run
 
     out = tmp_path / "exp"
     export_run(trained_run, out, int8=False, streaming=True)
@@ -249,7 +249,7 @@ def test_interrupted_export_leaves_previous_artefacts(trained_run, tmp_path, mon
 
 
 def test_bad_run_folders_exit_2(trained_run, tmp_path):
-    from edgetraj.export import export_run
+    from edgetraj.export.pipeline import export_run
 
     broken = tmp_path / "run"
     shutil.copytree(trained_run, broken)
@@ -284,9 +284,9 @@ def test_odometry_models_take_a_second_input(synthetic_recording, tmp_path):
     """model.odometry = true: window and temporal take `odometry` (batch, n, 2) too."""
     from conftest import tiny_config
 
-    from edgetraj.export import export_run
-    from edgetraj.onnx_metadata import read_metadata
-    from edgetraj.train import train
+    from edgetraj.export.pipeline import export_run
+    from edgetraj.runtime.onnx_metadata import read_metadata
+    from edgetraj.train.loop import train
 
     run = tmp_path / "run"
     train([synthetic_recording], run, tiny_config("model.odometry=true", "train.epochs=1"),
@@ -312,7 +312,7 @@ def test_odometry_models_take_a_second_input(synthetic_recording, tmp_path):
     # the Predictor streams the step model with odometry like the window model
     import cv2
 
-    from edgetraj.recording import load_recording
+    from edgetraj.data.recording import load_recording
     from edgetraj.runtime.predictor import Predictor
 
     rec = load_recording(synthetic_recording)
@@ -338,8 +338,8 @@ def test_kinematic_prior_models_export_with_parity(synthetic_recording, tmp_path
     runtime's pushes give the window model's trajectories."""
     from conftest import tiny_config
 
-    from edgetraj.export import export_run
-    from edgetraj.train import train
+    from edgetraj.export.pipeline import export_run
+    from edgetraj.train.loop import train
 
     run = tmp_path / "run"
     train([synthetic_recording], run,
@@ -358,7 +358,7 @@ def test_kinematic_prior_models_export_with_parity(synthetic_recording, tmp_path
         import cv2
         import numpy as np
 
-        from edgetraj.recording import load_recording
+        from edgetraj.data.recording import load_recording
         from edgetraj.runtime.predictor import Predictor
 
         step = _session(tmp_path / "exp" / "step.fp32.onnx")
@@ -397,7 +397,7 @@ def test_types_follow_cpu_flags_and_reduce_range_applies(exported_dir, trained_r
     import onnx
     from onnx import numpy_helper
 
-    from edgetraj import quantize
+    from edgetraj.export import quantize
 
     vnni = quantize.choose_types({"machine": "x86_64", "flags": ["avx2", "avx512_vnni"]})
     old = quantize.choose_types({"machine": "x86_64", "flags": ["avx2"]})
@@ -431,7 +431,7 @@ def test_types_follow_cpu_flags_and_reduce_range_applies(exported_dir, trained_r
 
 
 def test_same_run_same_bytes(trained_run, tmp_path):
-    from edgetraj.export import export_run
+    from edgetraj.export.pipeline import export_run
 
     a = export_run(trained_run, tmp_path / "a", int8=True, streaming=False, calib_samples=4)
     b = export_run(trained_run, tmp_path / "b", int8=True, streaming=False, calib_samples=4)
@@ -447,7 +447,7 @@ def test_gemm_path_conv_rewrite_is_exact(tmp_path):
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
-    from edgetraj.quantize import gemm_path_convs
+    from edgetraj.export.quantize import gemm_path_convs
 
     rng = np.random.default_rng(0)
 
@@ -513,8 +513,8 @@ def test_short_prior_matches_the_model(standstill):
     import torch
 
     from edgetraj.config import Config
-    from edgetraj.export import _short_prior_
-    from edgetraj.model import TemporalHead
+    from edgetraj.export.pipeline import _short_prior_
+    from edgetraj.train.model import TemporalHead
 
     cfg = Config()
     cfg.model.odometry, cfg.model.prior, cfg.model.standstill_speed = True, "ctrv", standstill

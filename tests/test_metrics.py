@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from edgetraj import metrics
-from edgetraj.baselines import constant_turn_rate, constant_velocity
+from edgetraj.eval import metrics
+from edgetraj.eval.baselines import constant_turn_rate, constant_velocity
 
 
 def test_metrics_hand_computed():
@@ -54,7 +54,7 @@ def test_constant_curvature_acceleration_stops_a_braking_car_and_keeps_its_line(
     """CCA-odo: a car braking at 2 m/s^2 from 4 m/s stops after 4 m and stays there; with no
     acceleration it is CTRV exactly; on a bend it keeps the curvature while it slows; a car
     accelerating from standstill moves off without a blow-up of w / v."""
-    from edgetraj.baselines import (
+    from edgetraj.eval.baselines import (
         constant_curvature_acceleration_odometry,
         constant_turn_rate_odometry,
     )

@@ -7,9 +7,9 @@ from click.testing import CliRunner
 from conftest import TINY_OVERRIDES, tiny_config, write_synthetic_recording
 
 from edgetraj.cli import cli
-from edgetraj.dataset import load_dataset, zebra_approach
-from edgetraj.safety import stopping_windows
-from edgetraj.windows import TRAIN
+from edgetraj.data.dataset import load_dataset, zebra_approach
+from edgetraj.data.stops import stopping_windows
+from edgetraj.data.windows import TRAIN
 
 
 def test_zebra_approach_keeps_a_pedestrian_ahead_or_a_stop_while_moving(synthetic_recording):
@@ -76,8 +76,8 @@ def test_cli_train_with_mine_records_it_and_refuses_a_data_drive(synthetic_recor
 def test_export_loads_a_mined_drive_as_mined(synthetic_recording, tmp_path):
     """Calibration and the INT8 check read the run's recordings again: a mined drive must
     come back as mined (zebra-approach windows only), not as a whole drive tested on."""
-    from edgetraj.export import _data_paths
-    from edgetraj.train import train
+    from edgetraj.export.pipeline import _data_paths
+    from edgetraj.train.loop import train
 
     other = write_synthetic_recording(tmp_path / "other", n_frames=80, seed=1)
     run = tmp_path / "run"

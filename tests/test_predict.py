@@ -13,15 +13,15 @@ import pytest
 from click.testing import CliRunner
 from test_runtime import expected_rb, make_window_model
 
-from edgetraj.camera import ego_to_pixel
+from edgetraj.data.camera import ego_to_pixel
 from edgetraj.errors import EdgetrajError
 
 
 def test_future_truth_and_odometry_are_make_windows_definitions(synthetic_recording):
     from edgetraj.config import DataConfig
-    from edgetraj.predict import future_truth, recording_odometry
-    from edgetraj.recording import load_recording
-    from edgetraj.windows import make_windows
+    from edgetraj.data.recording import load_recording
+    from edgetraj.data.windows import make_windows
+    from edgetraj.runtime.predict import future_truth, recording_odometry
 
     rec = load_recording(synthetic_recording)
     cfg = DataConfig(n_past=3, horizon=4, dt=0.5)
@@ -39,7 +39,7 @@ def test_future_truth_and_odometry_are_make_windows_definitions(synthetic_record
 
 @pytest.fixture(scope="module")
 def prediction(exported_dir, synthetic_recording, tmp_path_factory):
-    from edgetraj.predict import predict_recording
+    from edgetraj.runtime.predict import predict_recording
 
     out = tmp_path_factory.mktemp("predict") / "out"
     r = predict_recording(exported_dir / "model.int8.onnx", synthetic_recording, out,
@@ -51,7 +51,7 @@ def test_outputs_agree_with_the_predictor_and_each_other(prediction, exported_di
                                                          synthetic_recording):
     import cv2
 
-    from edgetraj.recording import load_recording
+    from edgetraj.data.recording import load_recording
     from edgetraj.runtime.predictor import Predictor
 
     r, out = prediction
@@ -95,7 +95,7 @@ def _colour_near(img, uv, colour, radius=4, tol=60) -> bool:
 
 
 def test_overlay_draws_boxes_where_the_numbers_say():
-    from edgetraj.overlay import PREDICTED, TRUTH, compose
+    from edgetraj.runtime.overlay import PREDICTED, TRUTH, compose
 
     frame = np.full((600, 800, 3), 128, np.uint8)
     truth = np.array([[4.0, 0.0], [8.0, 1.0], [12.0, 3.0]])
@@ -118,8 +118,8 @@ def test_overlay_draws_boxes_where_the_numbers_say():
 def test_predict_feeds_the_recordings_odometry(synthetic_recording, tmp_path):
     import cv2
 
-    from edgetraj.predict import predict_recording, recording_odometry
-    from edgetraj.recording import load_recording
+    from edgetraj.data.recording import load_recording
+    from edgetraj.runtime.predict import predict_recording, recording_odometry
 
     model = make_window_model(tmp_path / "odo.onnx", odometry=True)
     r = predict_recording(model, synthetic_recording, tmp_path / "out", every=0)
@@ -134,7 +134,7 @@ def test_predict_feeds_the_recordings_odometry(synthetic_recording, tmp_path):
 
 
 def test_bad_input_names_the_row_and_leaves_nothing(synthetic_recording, tmp_path, handmade_model):
-    from edgetraj.predict import predict_recording
+    from edgetraj.runtime.predict import predict_recording
 
     rec = tmp_path / "rec"
     shutil.copytree(synthetic_recording, rec)

@@ -1,14 +1,14 @@
 import numpy as np
 import pytest
 
-from edgetraj.errors import EdgetrajError
-from edgetraj.recording import (
+from edgetraj.data.recording import (
     REQUIRED_COLUMNS,
     find_table,
     heading_from_motion,
     load_recording,
     write_recording,
 )
+from edgetraj.errors import EdgetrajError
 
 
 def test_reads_the_published_sample(reference_table):

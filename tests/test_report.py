@@ -4,7 +4,7 @@ import numpy as np
 from click.testing import CliRunner
 
 from edgetraj.cli import cli
-from edgetraj.report import onnx_predict
+from edgetraj.runtime.batch_predict import onnx_predict
 
 
 def test_report_tables_and_figures(trained_run, exported_dir, synthetic_recording, tmp_path):
@@ -26,8 +26,8 @@ def test_report_tables_and_figures(trained_run, exported_dir, synthetic_recordin
 
 
 def test_onnx_predict_matches_torch_in_fp32(trained_run, exported_dir, synthetic_recording):
-    from edgetraj.dataset import load_dataset
-    from edgetraj.train import load_run, predict
+    from edgetraj.data.dataset import load_dataset
+    from edgetraj.train.loop import load_run, predict
 
     model, cfg, _ = load_run(trained_run)
     ds = load_dataset([synthetic_recording], cfg.data)

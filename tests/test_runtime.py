@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from edgetraj.data.frames import preprocess_frame
 from edgetraj.errors import EdgetrajError
-from edgetraj.frames import preprocess_frame
 
 N, W, H = 3, 64, 48  # n_past = horizon = N for the hand-built graphs
 
@@ -34,7 +34,7 @@ def _save(graph, path: Path, kind: str, cfg: dict, feature_size: int = 3, meta: 
     import onnx
     from onnx import helper
 
-    from edgetraj.onnx_metadata import build_metadata, set_metadata
+    from edgetraj.runtime.onnx_metadata import build_metadata, set_metadata
 
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
@@ -262,7 +262,7 @@ def test_model_without_metadata_or_mismatched(handmade, tmp_path):
 def _window_frames(rec_dir: Path, rows) -> list[np.ndarray]:
     import cv2
 
-    from edgetraj.recording import load_recording
+    from edgetraj.data.recording import load_recording
 
     rec = load_recording(rec_dir)
     return [cv2.imread(str(rec.image_path(int(i))), cv2.IMREAD_COLOR) for i in rows]
@@ -273,9 +273,9 @@ def test_exported_models_match_torch_on_raw_frames(exported_dir, trained_run, sy
     frames: the runtime preprocesses exactly as training did."""
     import torch
 
-    from edgetraj.dataset import load_dataset
+    from edgetraj.data.dataset import load_dataset
     from edgetraj.runtime.predictor import Predictor
-    from edgetraj.train import load_run
+    from edgetraj.train.loop import load_run
 
     model, cfg, _ = load_run(trained_run)
     ds = load_dataset([synthetic_recording], cfg.data)
@@ -306,7 +306,7 @@ def test_step_model_push_equals_window_push(exported_dir, synthetic_recording):
     reset() starts a new one."""
     import cv2
 
-    from edgetraj.recording import load_recording
+    from edgetraj.data.recording import load_recording
     from edgetraj.runtime.predictor import Predictor
 
     rec = load_recording(synthetic_recording)
@@ -369,7 +369,7 @@ def test_predictor_and_predict_work_where_torch_cannot_be_imported(
     code = f"""
         import json, sys
         import cv2
-        from edgetraj.recording import load_recording
+        from edgetraj.data.recording import load_recording
         from edgetraj.runtime.predictor import Predictor
         rec = load_recording({str(synthetic_recording)!r})
         frames = [cv2.imread(str(rec.image_path(i))) for i in range(6)]
@@ -403,8 +403,8 @@ def test_runtime_modules_do_not_import_torch(tmp_path):
     code = """
         import sys
         import edgetraj, edgetraj.runtime.predictor, edgetraj.runtime.session
-        import edgetraj.onnx_metadata, edgetraj.frames, edgetraj.camera, edgetraj.viz
-        import edgetraj.overlay, edgetraj.predict, edgetraj.windows, edgetraj.metrics
+        import edgetraj.runtime.onnx_metadata, edgetraj.data.frames, edgetraj.data.camera, edgetraj.eval.viz
+        import edgetraj.runtime.overlay, edgetraj.runtime.predict, edgetraj.data.windows, edgetraj.eval.metrics
         assert "torch" not in sys.modules
     """
     r = run_without_torch(code, tmp_path)

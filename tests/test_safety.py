@@ -1,8 +1,9 @@
 import numpy as np
 
-from edgetraj.baselines import constant_velocity
-from edgetraj.safety import per_tag, stop_metrics, stopping_windows
-from edgetraj.windows import Windows
+from edgetraj.data.stops import stopping_windows
+from edgetraj.data.windows import Windows
+from edgetraj.eval.baselines import constant_velocity
+from edgetraj.eval.safety import per_tag, stop_metrics
 
 
 def _windows(targets, past, tags):

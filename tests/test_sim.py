@@ -23,11 +23,11 @@ pytest.importorskip("libsumo")
 
 from click.testing import CliRunner  # noqa: E402
 
-from edgetraj.camera import IMAGE_HEIGHT, IMAGE_WIDTH  # noqa: E402
 from edgetraj.cli import cli  # noqa: E402
+from edgetraj.data.camera import IMAGE_HEIGHT, IMAGE_WIDTH  # noqa: E402
+from edgetraj.data.inspect_recording import inspect_recording  # noqa: E402
+from edgetraj.data.recording import TAGS, heading_from_motion, load_recording  # noqa: E402
 from edgetraj.errors import EdgetrajError  # noqa: E402
-from edgetraj.inspect_recording import inspect_recording  # noqa: E402
-from edgetraj.recording import TAGS, heading_from_motion, load_recording  # noqa: E402
 from edgetraj.sim import simulate  # noqa: E402
 from edgetraj.sim.levels import LEVELS  # noqa: E402
 from edgetraj.sim.network import RING_BEND_RADIUS_M  # noqa: E402

@@ -1,5 +1,5 @@
 """The simulator's parts on inputs the tests make: sensors on a known path, tags on a made-up
-frame, and the renderer's geometry against edgetraj.camera (what every overlay uses)."""
+frame, and the renderer's geometry against edgetraj.data.camera (what every overlay uses)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from edgetraj.camera import PX_PER_M, ego_to_pixel, px_per_m_at_height
+from edgetraj.data.camera import PX_PER_M, ego_to_pixel, px_per_m_at_height
 from edgetraj.sim import sensors, tags
 from edgetraj.sim.traffic import Frame
 

@@ -9,7 +9,7 @@ from conftest import TINY_OVERRIDES, tiny_config
 
 from edgetraj.cli import cli
 from edgetraj.errors import EdgetrajError
-from edgetraj.train import load_run, train
+from edgetraj.train.loop import load_run, train
 
 
 def _metrics(run):
@@ -177,8 +177,8 @@ def test_inspect_cli(reference_table, synthetic_recording, tmp_path):
 def test_shared_frames_forward_equals_plain_forward(trained_run, synthetic_recording):
     import torch
 
-    from edgetraj.dataset import load_dataset
-    from edgetraj.train import batch_tensors
+    from edgetraj.data.dataset import load_dataset
+    from edgetraj.train.loop import batch_tensors
 
     model, cfg, _ = load_run(trained_run)
     ds = load_dataset([synthetic_recording], cfg.data)
@@ -193,7 +193,7 @@ def test_shared_frames_forward_equals_plain_forward(trained_run, synthetic_recor
 
 
 def test_batch_order_covers_every_window_once():
-    from edgetraj.train import batch_order
+    from edgetraj.train.loop import batch_order
 
     batches = batch_order(23, 10, 5, np.random.default_rng(0))
     flat = np.concatenate(batches)
@@ -208,7 +208,7 @@ def test_kinematic_prior_is_constant_turn_rate_and_the_network_learns_a_correcti
     import torch
     from conftest import tiny_config
 
-    from edgetraj.model import build_model
+    from edgetraj.train.model import build_model
 
     cfg = tiny_config("model.odometry=true", "model.prior=ctrv")
     net = build_model(cfg).eval()
@@ -222,7 +222,7 @@ def test_kinematic_prior_is_constant_turn_rate_and_the_network_learns_a_correcti
     np.testing.assert_allclose(prior[1, :, 0], v * t, rtol=1e-5)
     assert np.all(np.abs(prior[1, :, 1]) < 1e-4)
     # the same formula as the odometry CTRV baseline the reports compare against
-    from edgetraj.baselines import constant_turn_rate_odometry
+    from edgetraj.eval.baselines import constant_turn_rate_odometry
 
     np.testing.assert_allclose(constant_turn_rate_odometry(odo.numpy(), t), prior, atol=1e-5)
 
@@ -247,8 +247,8 @@ def test_cca_prior_is_the_cca_baseline_and_stops_a_braking_car():
     import torch
     from conftest import tiny_config
 
-    from edgetraj.baselines import constant_curvature_acceleration_odometry
-    from edgetraj.model import build_model
+    from edgetraj.eval.baselines import constant_curvature_acceleration_odometry
+    from edgetraj.train.model import build_model
 
     cfg = tiny_config("model.odometry=true", "model.prior=cca")
     net = build_model(cfg).eval()
@@ -282,7 +282,7 @@ def test_prior_needs_odometry():
 def test_cosine_schedule_falls_from_lr_to_a_hundredth():
     from conftest import tiny_config
 
-    from edgetraj.train import epoch_lr
+    from edgetraj.train.loop import epoch_lr
 
     cfg = tiny_config("train.lr_schedule=cosine", "train.epochs=5", "train.lr=0.01")
     lrs = [epoch_lr(cfg, e) for e in range(1, 6)]
@@ -297,7 +297,7 @@ def test_coupled_weight_decay_shrinks_a_weight_without_gradient_at_full_lr(optim
     normalised to a step of ~lr per update; decoupled decay takes lr * wd * w."""
     import torch
 
-    from edgetraj.train import make_optimizer
+    from edgetraj.train.loop import make_optimizer
 
     def after_steps(decoupled: bool) -> float:
         model = torch.nn.Module()
@@ -321,7 +321,7 @@ def test_select_on_val_ade_keeps_the_epoch_with_the_lowest_val_ade(synthetic_rec
     import numpy as np
     from conftest import tiny_config
 
-    from edgetraj.train import train
+    from edgetraj.train.loop import train
 
     run = tmp_path / "run"
     train([synthetic_recording], run, tiny_config("train.epochs=4", "train.select=val_ade"),
@@ -341,7 +341,7 @@ def test_standstill_gate_outputs_the_prior_below_the_speed_and_survives_the_fold
     import torch
     from conftest import tiny_config
 
-    from edgetraj.model import build_model
+    from edgetraj.train.model import build_model
 
     cfg = tiny_config("model.odometry=true", "model.prior=ctrv", "model.standstill_speed=0.1")
     net = build_model(cfg).eval()
@@ -377,10 +377,10 @@ def test_stop_weight_weighs_the_stopping_windows(synthetic_recording, tmp_path):
     from conftest import tiny_config
 
     from edgetraj.config import DataConfig
-    from edgetraj.dataset import load_dataset
+    from edgetraj.data.dataset import load_dataset
+    from edgetraj.data.stops import stopping_windows
     from edgetraj.errors import EdgetrajError
-    from edgetraj.safety import stopping_windows
-    from edgetraj.train import train
+    from edgetraj.train.loop import train
 
     tr = load_dataset([synthetic_recording], DataConfig(), with_frames=False).split("train")
     assert 0 < stopping_windows(tr)[0].sum() < len(tr)  # something to weigh, not everything
@@ -403,7 +403,7 @@ def test_stop_weight_from_epoch_trains_plain_until_then(synthetic_recording, tmp
     from conftest import tiny_config
 
     from edgetraj.errors import EdgetrajError
-    from edgetraj.train import train
+    from edgetraj.train.loop import train
 
     rows = {}
     for name, extra in (("plain", ()), ("late", ("train.stop_weight=20",
@@ -428,7 +428,7 @@ def test_shared_target_norm_scales_every_output_alike(synthetic_recording, tmp_p
     from safetensors.numpy import load_file
 
     from edgetraj.errors import EdgetrajError
-    from edgetraj.train import train
+    from edgetraj.train.loop import train
 
     std = {}
     for norm in ("per_output", "shared"):
@@ -450,7 +450,7 @@ def test_overshoot_weight_makes_the_loss_an_expectile_one():
     the expectile (short of the mean, toward the stops) at weight 9."""
     import torch
 
-    from edgetraj.train import window_losses
+    from edgetraj.train.loop import window_losses
 
     target = np.array([[[10.0, 0.0]], [[10.0, 0.0]]])
     pred = np.array([[[11.0, 0.0]], [[9.0, 0.0]]])  # 1 m past the truth, 1 m short of it

@@ -2,8 +2,16 @@ import numpy as np
 import pytest
 
 from edgetraj.config import DataConfig
-from edgetraj.recording import Recording
-from edgetraj.windows import TEST, TRAIN, VAL, interpolate_track, make_windows, split_labels, to_ego
+from edgetraj.data.recording import Recording
+from edgetraj.data.windows import (
+    TEST,
+    TRAIN,
+    VAL,
+    interpolate_track,
+    make_windows,
+    split_labels,
+    to_ego,
+)
 
 
 def _rec(t, xy_map, yaw_deg=None):

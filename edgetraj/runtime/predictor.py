@@ -9,12 +9,12 @@
 
 Everything the predictor needs comes from the model files' edgetraj metadata (input size,
 n_past, horizon, offsets, odometry), so a model and its preprocessing cannot drift apart.
-Frames are preprocessed by `edgetraj.frames.preprocess_frame`, the same function training
+Frames are preprocessed by `edgetraj.data.frames.preprocess_frame`, the same function training
 used. With the streaming pair each frame goes through the encoder once and its feature is
 cached; the temporal head runs on the last n features (the window model instead reruns the
 whole window on every push). The step model does a push in one session run: the new frame
 and the LSTM state of the n-1 unfinished windows in, the trajectory and the next state out
-(see edgetraj/export.py, `_step_module`); it is the fastest way to stream, and its outputs
+(see edgetraj/export/pipeline.py, `_step_module`); it is the fastest way to stream, and its outputs
 equal the window model's (FP32 parity is checked at export).
 
 Mistakes fail loudly: a frame of the wrong size or channel count, a timestamp not after the
@@ -32,10 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
-from edgetraj.camera import IMAGE_HEIGHT, IMAGE_WIDTH
+from edgetraj.data.camera import IMAGE_HEIGHT, IMAGE_WIDTH
+from edgetraj.data.frames import preprocess_frame
 from edgetraj.errors import EdgetrajError
-from edgetraj.frames import preprocess_frame
-from edgetraj.onnx_metadata import read_metadata
+from edgetraj.runtime.onnx_metadata import read_metadata
 
 P = "edgetraj."
 # Keys an encoder and its temporal head (or a window model's view of the data) must share.

@@ -40,7 +40,7 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
     `level` is 1 or 2 (levels.LEVELS) or a custom `levels.Level`. `frames` defaults to the
     level's (1000 / 5000). `image_size` other than 800x600 keeps the
     camera's field of view (for quick tests). `camera_ahead_m` moves the camera forward along
-    the ego's axis (0: the paper's camera, centred on the ego; see edgetraj.camera).
+    the ego's axis (0: the paper's camera, centred on the ego; see edgetraj.data.camera).
     `on_frame(done, total)` reports progress.
     """
     import importlib.util
@@ -53,7 +53,7 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
                                 "pip install -e '.[sim]'")
 
     from edgetraj.atomic import atomic_directory
-    from edgetraj.recording import write_recording
+    from edgetraj.data.recording import write_recording
     from edgetraj.sim import bev_renderer, demand, levels, sensors, tags, traffic
     from edgetraj.sim import network as netmod
 

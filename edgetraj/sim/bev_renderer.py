@@ -1,6 +1,6 @@
 """What the paper's BEV camera sees, drawn from simulation state (never steps the simulation).
 
-The camera model is `edgetraj.camera`: 15 m above the ego, looking down, FOV 90 deg, 800x600,
+The camera model is `edgetraj.data.camera`: 15 m above the ego, looking down, FOV 90 deg, 800x600,
 PX_PER_M = 26.67 px/m on the ground, the ego at the image centre driving towards the right edge,
 the ego's left at the top. Overlays of other modules use the same model, so they line up.
 
@@ -18,7 +18,7 @@ import zlib
 import cv2
 import numpy as np
 
-from edgetraj.camera import IMAGE_HEIGHT, IMAGE_WIDTH, PX_PER_M, px_per_m_at_height
+from edgetraj.data.camera import IMAGE_HEIGHT, IMAGE_WIDTH, PX_PER_M, px_per_m_at_height
 from edgetraj.sim.demand import EGO_HEIGHT_M, EGO_LENGTH_M, EGO_WIDTH_M
 
 # BGR colours

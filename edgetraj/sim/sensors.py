@@ -2,7 +2,7 @@
 
 Everything comes from the ego's body pose (centre and heading, see traffic.py) at every SUMO
 step, so the sensors agree with the positions a reader sees. Conventions of the file (CARLA,
-left-handed; see edgetraj.recording):
+left-handed; see edgetraj.data.recording):
 
 - speed_vehicle: km/h, the centre's velocity along the heading;
 - imu_X: longitudinal acceleration (m/s^2, + speeding up); imu_Y: lateral acceleration,

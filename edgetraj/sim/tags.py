@@ -1,4 +1,4 @@
-"""Per-frame scenario tags (the vocabulary is edgetraj.recording.TAGS), from simulation state.
+"""Per-frame scenario tags (the vocabulary is edgetraj.data.recording.TAGS), from simulation state.
 
 Thresholds are in one place so a user slicing by tag knows what a tag means.
 """

@@ -25,11 +25,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from edgetraj import metrics
-from edgetraj.recording import TAGS
+from edgetraj.data.recording import TAGS
+from edgetraj.data.stops import (
+    STOP_SPEED_MS,
+    moving,
+    step_speeds,
+    stopping_windows,
+)
+from edgetraj.eval import metrics
 
-STOP_SPEED_MS = 0.3
-MOVING_SPEED_MS = 1.0
 MISSED_STOP_M = 2.0
 
 
@@ -39,33 +43,10 @@ def _path_lengths(xy: np.ndarray) -> np.ndarray:
     return np.cumsum(np.linalg.norm(np.diff(full, axis=1), axis=-1), axis=1)
 
 
-def _step_speeds(xy: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """(N, H, 2) positions -> (N, H) speed into each offset, m/s."""
-    full = np.concatenate([np.zeros((len(xy), 1, 2)), xy.astype(np.float64)], axis=1)
-    return np.linalg.norm(np.diff(full, axis=1), axis=-1) / np.diff(np.concatenate([[0.0], offsets]))
-
-
-def _moving(w) -> np.ndarray:
-    """The ego was moving over the last past step."""
-    last_step = w.past[:, -1] - w.past[:, -2] if w.past.shape[1] > 1 else np.zeros((len(w), 2))
-    last_dt = np.maximum(-w.t_past[:, -2], 1e-3) if w.past.shape[1] > 1 else np.ones(len(w))
-    return np.linalg.norm(last_step, axis=-1) / last_dt > MOVING_SPEED_MS
-
-
-def stopping_windows(w) -> tuple[np.ndarray, np.ndarray]:
-    """Boolean mask of windows where the ego comes to a stop, and the stop offset index."""
-    slow = _step_speeds(w.target, w.offsets) < STOP_SPEED_MS
-    stops = _moving(w) & slow.any(axis=1)
-    # speed[k] is the speed into offset k; the ego stands from the position before it
-    first_slow = np.argmax(slow, axis=1)
-    stop_idx = np.maximum(first_slow - 1, 0)
-    return stops, stop_idx
-
-
 def cut_short(pred: np.ndarray, w) -> tuple[np.ndarray, np.ndarray]:
     """Masks over `w`: the going windows (moving, and the truth does not stop), and those of
     them whose prediction travels more than MISSED_STOP_M less than the ego."""
-    going = _moving(w) & ~stopping_windows(w)[0]
+    going = moving(w) & ~stopping_windows(w)[0]
     short = _path_lengths(pred.astype(np.float64))[:, -1] \
         < _path_lengths(w.target.astype(np.float64))[:, -1] - MISSED_STOP_M
     return going, going & short
@@ -73,7 +54,7 @@ def cut_short(pred: np.ndarray, w) -> tuple[np.ndarray, np.ndarray]:
 
 def predicts_stop(pred: np.ndarray, w) -> np.ndarray:
     """Mask over `w`: the prediction's last step is slower than STOP_SPEED_MS."""
-    return _step_speeds(pred, w.offsets)[:, -1] < STOP_SPEED_MS
+    return step_speeds(pred, w.offsets)[:, -1] < STOP_SPEED_MS
 
 
 def stop_metrics(pred: np.ndarray, w) -> dict:

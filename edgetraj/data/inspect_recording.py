@@ -6,7 +6,7 @@ from collections import Counter
 
 import numpy as np
 
-from edgetraj.recording import TAGS, Problem, load_recording
+from edgetraj.data.recording import TAGS, Problem, load_recording
 
 STOPPED_MS = 0.1  # below this speed (m/s) the ego counts as standing
 

@@ -56,7 +56,7 @@ def build_metadata(config: dict, kind: str, precision: str, feature_size: int,
         "offsets_s": json.dumps([round(dt * (k + 1), 9) for k in range(horizon)]),
         "units": UNITS,
         "odometry": "true" if config["model"].get("odometry") else "false",
-        # where the BEV camera was in the frames it learnt from (edgetraj.camera; 0: the paper's)
+        # where the BEV camera was in the frames it learnt from (edgetraj.data.camera; 0: the paper's)
         "camera_ahead_m": repr(float(camera_ahead_m)),
         "config": json.dumps(config, sort_keys=True),
     }

@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from edgetraj.atomic import write_json, write_text
-from edgetraj.baselines import SHORT_NAMES, all_baselines
 from edgetraj.config import Config, apply_overrides, validate
-from edgetraj.dataset import load_dataset
-from edgetraj.safety import stop_metrics
+from edgetraj.data.dataset import load_dataset
+from edgetraj.eval.baselines import SHORT_NAMES, all_baselines
+from edgetraj.eval.safety import stop_metrics
 
 METRIC_KEYS = ("armse", "amape", "aed", "ade_m", "fde_m")
 # CI-sized: two epochs, one seed, depths 1 and 2; the full run uses the config's epochs.
@@ -34,8 +34,8 @@ def _mean_std(values):
 def run_ablation(levels: dict[str, list], out: str | Path, lstm_layers=(1, 2, 3, 4),
                  seeds: int = 3, overrides: list[str] | None = None, int8: bool = True,
                  progress: bool = True, log=print) -> dict:
-    from edgetraj import metrics
-    from edgetraj.train import load_run, predict, train
+    from edgetraj.eval import metrics
+    from edgetraj.train.loop import load_run, predict, train
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -93,9 +93,9 @@ def run_ablation(levels: dict[str, list], out: str | Path, lstm_layers=(1, 2, 3,
 
 def _int8_metrics(run_dir: Path, export_dir: Path, ds, w) -> dict:
     """Export the run (FP32 + INT8 window model) and evaluate INT8 through ONNX Runtime."""
-    from edgetraj import metrics
-    from edgetraj.export import export_run
-    from edgetraj.report import onnx_predict
+    from edgetraj.eval import metrics
+    from edgetraj.export.pipeline import export_run
+    from edgetraj.runtime.batch_predict import onnx_predict
 
     info = export_run(run_dir, export_dir, int8=True, streaming=False, max_ade_increase=1e9)
     pred = onnx_predict(export_dir / "model.int8.onnx", ds, w)

@@ -24,11 +24,11 @@ from safetensors.torch import load_file, save_file
 from edgetraj import __version__
 from edgetraj.atomic import atomic_path, write_json, write_text
 from edgetraj.config import Config, config_from_json, save_config
-from edgetraj.dataset import Dataset, load_dataset
+from edgetraj.data.dataset import Dataset, load_dataset
+from edgetraj.data.stops import stopping_windows
+from edgetraj.data.windows import Windows
 from edgetraj.errors import EdgetrajError
-from edgetraj.model import TrajectoryNet, build_model, count_parameters
-from edgetraj.safety import stopping_windows
-from edgetraj.windows import Windows
+from edgetraj.train.model import TrajectoryNet, build_model, count_parameters
 
 METRICS_FIELDS = ("epoch", "train_loss", "val_loss", "val_ade_m", "lr", "seconds")
 
@@ -125,7 +125,7 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
           progress: bool = True, log=print, mine=()) -> dict:
     """Train a model on the recordings' train split; returns the run summary (run.json).
     `mine`: more recordings, of which only the zebra-approach windows are trained on
-    (edgetraj.dataset.zebra_approach)."""
+    (edgetraj.data.dataset.zebra_approach)."""
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not resume:
         raise EdgetrajError(f"{out}: run folder is not empty (pass --resume to continue it, "

@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from edgetraj import metrics
-from edgetraj.baselines import all_baselines
-from edgetraj.dataset import load_dataset
+from edgetraj.eval import metrics
+from edgetraj.eval.baselines import all_baselines
 
 
 def evaluate_predictions(pred: np.ndarray, w) -> dict:
@@ -16,23 +13,6 @@ def evaluate_predictions(pred: np.ndarray, w) -> dict:
     out = metrics.summary(pred, w.target)
     out["baselines"] = {name: metrics.summary(p, w.target)
                         for name, p in all_baselines(w).items()}
-    return out
-
-
-def evaluate_run(run: str | Path, data_paths, split: str = "test", plot: Path | None = None,
-                 progress: bool = False) -> dict:
-    from edgetraj.train import load_run, predict
-
-    model, cfg, _ = load_run(run)
-    ds = load_dataset(data_paths, cfg.data, progress=progress)
-    w = ds.split(split)
-    pred = predict(model, ds, w)
-    out = {"run": str(run), "split": split} | evaluate_predictions(pred, w)
-    if plot is not None and len(w):
-        from edgetraj.viz import paths_figure
-
-        paths_figure(ds, w, pred, plot, baselines=all_baselines(w))
-        out["plot"] = str(plot)
     return out
 
 

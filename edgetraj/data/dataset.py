@@ -16,13 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from edgetraj.camera import recording_camera_ahead_m
 from edgetraj.config import DataConfig
+from edgetraj.data.camera import recording_camera_ahead_m
+from edgetraj.data.frames import load_frames, read_frame
+from edgetraj.data.recording import load_recording
+from edgetraj.data.stops import stopping_windows
+from edgetraj.data.windows import SPLIT_NAMES, TRAIN, Windows, concat_windows, make_windows
 from edgetraj.errors import EdgetrajError
-from edgetraj.frames import load_frames, read_frame
-from edgetraj.recording import load_recording
-from edgetraj.safety import stopping_windows
-from edgetraj.windows import SPLIT_NAMES, TRAIN, Windows, concat_windows, make_windows
 
 MINE_MIN_SPEED_MS = 1.0  # a mined window's ego moves at its last frame (standing is plenty)
 
@@ -32,7 +32,7 @@ class Dataset:
     frames: np.ndarray   # (F, H, W, 3) uint8, all recordings concatenated
     windows: Windows     # frame_idx points into `frames`
     sources: list[dict]  # per recording: table path, frames, sha256 of the table
-    camera_ahead_m: float = 0.0  # the recordings' camera offset (edgetraj.camera), all equal
+    camera_ahead_m: float = 0.0  # the recordings' camera offset (edgetraj.data.camera), all equal
 
     def split(self, name: str) -> Windows:
         return self.windows.select(self.windows.split == SPLIT_NAMES[name])

@@ -3,14 +3,14 @@
 Every frame of the recording is pushed in time order through `Predictor.push` (the streaming
 loop a car runs); from the n-th frame on each push yields the future positions. Where the
 recording goes on long enough, the true future positions are computed with the same
-definitions training used (`edgetraj.windows`: time-interpolated track, ego frame of the
+definitions training used (`edgetraj.data.windows`: time-interpolated track, ego frame of the
 last past frame), so predictions and truth compare like for like.
 
 Output folder (written whole or not at all, see `edgetraj.atomic.atomic_directory`):
     predictions.json   settings, summary metrics, and per frame: pred / truth (metres)
     predictions.csv    one row per frame and offset: frame, row, t_s, offset_s, x, y,
                        x_true, y_true (empty where the recording ends before that future)
-    frames/frame_NNNNNN.png   every `every`-th predicted frame drawn (edgetraj.overlay)
+    frames/frame_NNNNNN.png   every `every`-th predicted frame drawn (edgetraj.runtime.overlay)
     predictions.mp4    with video=True: every predicted frame, real time by default
 
 The error figures cover every frame of the recording, training frames included if this is
@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from edgetraj.data.recording import Recording, load_recording
+from edgetraj.data.windows import interpolate_track, to_ego, yaw_rate_from_heading
 from edgetraj.errors import EdgetrajError
-from edgetraj.recording import Recording, load_recording
-from edgetraj.windows import interpolate_track, to_ego, yaw_rate_from_heading
 
 VIDEO_NAME = "predictions.mp4"
 
@@ -35,7 +35,7 @@ VIDEO_NAME = "predictions.mp4"
 def future_truth(rec: Recording, horizon: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """True future positions (N, H, 2) in the ego frame of each row, NaN where the recording
     ends before t + H*dt; and the (N,) mask of rows that have them. Same definitions and
-    reach condition as `edgetraj.windows.make_windows`."""
+    reach condition as `edgetraj.data.windows.make_windows`."""
     t = rec.t - rec.t[0]
     xy, heading = rec.map_xy, rec.heading
     offsets = dt * np.arange(1, horizon + 1)
@@ -73,9 +73,9 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
     import cv2
 
     from edgetraj.atomic import atomic_directory, write_json, write_text
-    from edgetraj.camera import recording_camera_ahead_m
-    from edgetraj.metrics import summary
-    from edgetraj.overlay import compose
+    from edgetraj.data.camera import recording_camera_ahead_m
+    from edgetraj.eval.metrics import summary
+    from edgetraj.runtime.overlay import compose
     from edgetraj.runtime.predictor import Predictor
 
     if every < 0:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from edgetraj.camera import IMAGE_WIDTH, PX_PER_M, ego_to_pixel
+from edgetraj.data.camera import IMAGE_WIDTH, PX_PER_M, ego_to_pixel
 
 # BGR, the paper's colours; the same blue and red as viz.COLOURS.
 TRUTH = (255, 80, 0)

@@ -341,8 +341,8 @@ def _check_frame_size(paths: list[Path]) -> None:
     """Camera frames must be the 800x600 the runtime resizes from (docs/format.md)."""
     import cv2
 
-    from edgetraj.camera import IMAGE_HEIGHT, IMAGE_WIDTH
-    from edgetraj.recording import load_recording
+    from edgetraj.data.camera import IMAGE_HEIGHT, IMAGE_WIDTH
+    from edgetraj.data.recording import load_recording
 
     for p in paths:
         rec = load_recording(p)
@@ -450,13 +450,13 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
     import onnx
     import torch
 
-    from edgetraj import quantize
-    from edgetraj.dataset import load_dataset
-    from edgetraj.metrics import summary
-    from edgetraj.model import RGB_MEAN, RGB_STD
-    from edgetraj.onnx_metadata import build_metadata, set_metadata
+    from edgetraj.export import quantize
+    from edgetraj.data.dataset import load_dataset
+    from edgetraj.eval.metrics import summary
+    from edgetraj.train.model import RGB_MEAN, RGB_STD
+    from edgetraj.runtime.onnx_metadata import build_metadata, set_metadata
     from edgetraj.runtime.session import describe_options, make_session
-    from edgetraj.train import load_run
+    from edgetraj.train.loop import load_run
 
     say = log or (lambda m: None)
     t_start = time.perf_counter()

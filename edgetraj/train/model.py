@@ -16,8 +16,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from edgetraj.baselines import CCA_MIN_SPEED
 from edgetraj.config import Config, ModelConfig
+from edgetraj.data.windows import CCA_MIN_SPEED
 
 # ImageNet-style per-channel statistics; any fixed affine map works, it only centres inputs.
 RGB_MEAN = (0.485, 0.456, 0.406)

@@ -16,24 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from edgetraj.atomic import atomic_path, write_json, write_text
-from edgetraj.baselines import all_baselines
-from edgetraj.safety import safety_report, stopping_windows
-
-
-def onnx_predict(model_path: Path, ds, w, batch: int = 64) -> np.ndarray:
-    """(N, H, 2) predictions of an exported window model through ONNX Runtime."""
-    from edgetraj.runtime.session import make_session
-
-    sess = make_session(str(model_path))
-    names = {i.name for i in sess.get_inputs()}
-    out = []
-    for s in range(0, len(w), batch):
-        idx = np.arange(s, min(s + batch, len(w)))
-        feeds = {"frames": ds.frames[w.frame_idx[idx]]}
-        if "odometry" in names:
-            feeds["odometry"] = w.odometry[idx]
-        out.append(sess.run(["trajectory"], feeds)[0])
-    return np.concatenate(out).reshape(len(w), -1, 2) if out else np.zeros((0, 1, 2))
+from edgetraj.data.stops import stopping_windows
+from edgetraj.eval.baselines import all_baselines
+from edgetraj.eval.safety import safety_report
 
 
 def _savefig(fig, path: Path) -> None:
@@ -61,7 +46,7 @@ def paths_figure(ds, w, preds: dict[str, np.ndarray], path: Path) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from edgetraj.camera import PX_PER_M
+    from edgetraj.data.camera import PX_PER_M
 
     tags = ["bend", "overtaking", "overtaken", "stopping_for_pedestrian"]
     chosen = []
@@ -172,27 +157,21 @@ def int8_error_figure(w, fp32: np.ndarray, int8: np.ndarray, path: Path) -> dict
             "int8_minus_fp32_max_m": {"median": float(np.median(d)), "max": float(d.max())}}
 
 
-def make_report(run: Path, data, out: Path, int8_model: Path | None = None) -> dict:
-    from edgetraj.dataset import load_dataset
-    from edgetraj.recording import load_recording
-    from edgetraj.train import load_run, predict
-
+def write_report(ds, w, pred: np.ndarray, rec, out: Path, header: dict,
+                 int8_pred: np.ndarray | None = None) -> dict:
+    """Safety metrics and figures of predictions `pred` (and `int8_pred`) on windows `w` of
+    dataset `ds`; `rec` is the first recording (its speed trace); `header` ({"run", "data"})
+    opens the report. Writes safety.json/.md and the figures into `out`."""
     out = Path(out)  # created by the first (atomic) write, after every input has loaded
-    model, cfg, _ = load_run(run)
-    ds = load_dataset(list(data), cfg.data)
-    w = ds.split("test")
-    pred = predict(model, ds, w)
     base = all_baselines(w)
-    rep = {"run": str(run), "data": [str(d) for d in data], "test_windows": len(w),
+    rep = header | {"test_windows": len(w),
            "fp32": safety_report(pred, w, base)}
     preds = {"CNN-LSTM": pred}
-    if int8_model is not None:
-        p8 = onnx_predict(Path(int8_model), ds, w)
-        rep["int8"] = safety_report(p8, w)
-        rep["int8_vs_fp32"] = int8_error_figure(w, pred, p8, out / "int8_error.png")
-        preds["CNN-LSTM INT8"] = p8
+    if int8_pred is not None:
+        rep["int8"] = safety_report(int8_pred, w)
+        rep["int8_vs_fp32"] = int8_error_figure(w, pred, int8_pred, out / "int8_error.png")
+        preds["CNN-LSTM INT8"] = int8_pred
     rep["paths_figure_tags"] = paths_figure(ds, w, preds | base, out / "paths.png")
-    rec = load_recording(data[0])
     # the speed trace is the first recording's; its windows come first in `w`
     rep["speed_profile"] = speed_profile_figure(
         rec.t, rec.speed_kmh, w, {"CNN-LSTM": pred, "constant_velocity": base["constant_velocity"]},

@@ -18,11 +18,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from edgetraj.config import DataConfig
+from edgetraj.data.recording import Recording
 from edgetraj.errors import EdgetrajError
-from edgetraj.recording import Recording
 
 TRAIN, VAL, TEST, DROPPED = 0, 1, 2, -1
 SPLIT_NAMES = {"train": TRAIN, "val": VAL, "test": TEST}
+
+# Below this speed (m/s) a kinematic extrapolation takes the curvature as yaw rate /
+# CCA_MIN_SPEED: a car moving off from standstill has no meaningful curvature yet (w / v
+# would blow up as v -> 0). The baselines and the model's prior share it.
+CCA_MIN_SPEED = 1.0
 
 
 @dataclass

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from edgetraj.camera import IMAGE_WIDTH, PX_PER_M, ego_to_pixel
+from edgetraj.data.camera import IMAGE_WIDTH, PX_PER_M, ego_to_pixel
 
 COLOURS = {"truth": (255, 80, 0), "model": (0, 0, 255), "constant_velocity": (160, 160, 160),
            "constant_turn_rate": (90, 90, 90)}

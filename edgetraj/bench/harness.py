@@ -14,7 +14,8 @@ How it measures (and why):
 - current RSS is sampled between chunks: a soak run (`--runs 100000`) shows whether memory
   grows after warm-up.
 
-Torch is imported only for the eager baseline (`torch_run`); OpenVINO only when asked for.
+Never imports torch (the eager baseline is an `extra` runner from train/torch_bench.py);
+OpenVINO only when asked for.
 """
 
 from __future__ import annotations
@@ -229,8 +230,8 @@ class InputPool:
 
     def _recording_frames(self, h: int, w: int) -> np.ndarray:
         if (h, w) not in self._frames:
-            from edgetraj.frames import load_frames
-            from edgetraj.recording import load_recording
+            from edgetraj.data.frames import load_frames
+            from edgetraj.data.recording import load_recording
 
             rec = load_recording(self.data)
             self._frames[(h, w)] = load_frames(rec, w, h)
@@ -432,43 +433,6 @@ def streaming_runner(encoder, temporal, threads: int, batch: int, pool: InputPoo
         "session": describe_options(threads, spinning)})
 
 
-def torch_runner(run, threads: int, batch: int, pool: InputPool) -> Runner:
-    """The PyTorch eager FP32 model of a run folder (the baseline a user starts from).
-
-    libgomp's workers spin after every parallel region by default; interleaved with other
-    runtimes on the same cores that spinning slowed torch itself 5-10x (p50 52 -> 6 ms on
-    a loaded machine) and the next ORT run 2x. OMP_WAIT_POLICY=PASSIVE (unless the user set
-    it) is therefore set before torch is first imported; it cannot change afterwards.
-    """
-    if "torch" not in sys.modules:
-        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    import torch
-
-    from edgetraj.train import load_run
-
-    model, cfg, _ = load_run(run)
-    torch.set_num_threads(threads)
-    try:
-        torch.set_num_interop_threads(1)
-    except RuntimeError:  # can only be set once per process, before any parallel work
-        pass
-    d = cfg.data
-    shape = (batch, d.n_past, d.image_height, d.image_width, 3)
-    frames = [torch.from_numpy(a) for a in pool.windows(shape)]
-    odo = ([torch.from_numpy(a) for a in pool.floats((batch, d.n_past, 2), 0)]
-           if cfg.model.odometry else [None] * pool.size)
-
-    def step(i: int):
-        with torch.inference_mode():
-            return model(frames[i], odo[i])
-
-    return Runner(f"torch eager {Path(run).name}", "torch", step, {
-        "run": str(run), "input_shape": list(shape), "precision": "fp32",
-        "torch_threads": torch.get_num_threads(), "torch_interop_threads":
-            torch.get_num_interop_threads(),
-        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default (set before torch)")})
-
-
 def openvino_runner(path, threads: int, batch: int, pool: InputPool) -> Runner:
     """OpenVINO's CPU plugin on the same ONNX file, default precision (bf16 where AMX is).
 
@@ -537,11 +501,13 @@ def _streaming_pairs(streaming) -> list[tuple]:
 
 
 def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup: int = 50,
-              runs: int = 500, batch: int = 1, streaming=None, torch_run=None, data=None,
+              runs: int = 500, batch: int = 1, streaming=None, extra=(), data=None,
               progress: bool = False, openvino: Sequence[str | os.PathLike] = (),
               spinning: bool | None = None) -> dict:
-    """Benchmark window models (and optionally streaming pairs, OpenVINO on ONNX files, the
-    torch eager model of a run) interleaved on `threads` pinned cores.
+    """Benchmark window models (and optionally streaming pairs, OpenVINO on ONNX files, and
+    `extra` runner factories, each `f(threads, batch, pool) -> Runner`: the torch eager model
+    is one, train/torch_bench.py, so this module never imports torch) interleaved on
+    `threads` pinned cores.
 
     `streaming` is one (encoder, temporal) pair or a list of pairs. `spinning` None means
     the Predictor's default, ORT thread spinning off (spinning bought ~20 % p50 only on an
@@ -553,7 +519,7 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
             raise EdgetrajError(f"{name} {v}: must be a whole number >= {lo}")
     models, openvino = [os.fspath(m) for m in models], [os.fspath(m) for m in openvino]
     pairs = _streaming_pairs(streaming)
-    if not (models or pairs or torch_run or openvino):
+    if not (models or pairs or extra or openvino):
         raise EdgetrajError("nothing to benchmark: give MODEL.onnx, --streaming or --torch")
     cores = pin_cores(threads)
     if spinning is None:
@@ -572,8 +538,7 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
                 continue
             runners.append(openvino_runner(m, threads, batch, pool))
         runners += [streaming_runner(e, t, threads, batch, pool, spinning) for e, t in pairs]
-        if torch_run is not None:
-            runners.append(torch_runner(torch_run, threads, batch, pool))
+        runners += [make(threads, batch, pool) for make in extra]
         _unique_names(runners)
         pinned = _threads_on(cores)  # after the runtimes made their pools: all on our cores?
         times, memory = interleave(runners, warmup, runs, pool.size, progress)

@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from edgetraj.data.windows import CCA_MIN_SPEED
+
 
 def _last_step(past: np.ndarray, t_past: np.ndarray):
     """Speed (m/s) and yaw rate (rad/s) from the last two steps of each window's past."""
@@ -85,11 +87,6 @@ def constant_turn_rate_odometry(odometry, offsets) -> np.ndarray:
     v = odometry[:, -1, 0, None].astype(np.float64)
     w = odometry[:, -1, 1, None].astype(np.float64)
     return _along_circle(v * offsets[None, :], w * offsets[None, :])
-
-
-# Below this speed (m/s) the curvature is yaw rate / CCA_MIN_SPEED: a car moving off from
-# standstill has no meaningful curvature yet (w / v would blow up as v -> 0).
-CCA_MIN_SPEED = 1.0
 
 
 def constant_curvature_acceleration_odometry(odometry, offsets, t_past=None) -> np.ndarray:

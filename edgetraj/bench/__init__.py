@@ -1,0 +1,1 @@
+"""Latency benchmarks: interleaved, pinned, side by side (harness.py). Torch-free."""
