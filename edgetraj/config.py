@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -204,9 +205,15 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     if path is not None:
         path = Path(path)
         try:
-            d = tomllib.loads(path.read_text())
+            d = tomllib.loads(path.read_text(encoding="utf-8"))
         except FileNotFoundError:
             raise EdgetrajError(f"{path}: no such config file") from None
+        except IsADirectoryError:
+            raise EdgetrajError(f"{path}: is a folder, not a config file") from None
+        except UnicodeDecodeError as e:
+            raise EdgetrajError(f"{path}: not UTF-8 text (byte {e.start})") from None
+        except OSError as e:
+            raise EdgetrajError(f"{path}: cannot read ({e.strerror or e})") from None
         except tomllib.TOMLDecodeError as e:
             raise EdgetrajError(f"{path}: not valid TOML ({e})") from None
         apply_dict(cfg, d, str(path))
@@ -215,20 +222,54 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     return cfg
 
 
+# Every numeric field's allowed range, (low, high, low is inclusive). A value outside, or not
+# finite, is refused with the field, the value and the range before anything runs: these
+# are the values that passed the type check and crashed later (a 0-pixel resize, 0 threads,
+# a NaN learning rate).
+RANGES = {
+    "data.n_past": (1, 64, True), "data.horizon": (1, 64, True), "data.dt": (0, 60, False),
+    "data.image_width": (16, 4096, True), "data.image_height": (16, 4096, True),
+    "data.split_blocks": (1, 1000, True),
+    "model.stem_channels": (1, 4096, True), "model.conv_channels": (1, 4096, True),
+    "model.conv_strides": (1, 4, True), "model.squeeze_channels": (0, 4096, True),
+    "model.enc_fc1": (1, 65536, True), "model.enc_fc2": (1, 65536, True),
+    "model.lstm_hidden": (1, 65536, True), "model.lstm_layers": (1, 8, True),
+    "model.lstm_dropout": (0, 1, True), "model.fc_dropout": (0, 1, True),
+    "model.head_fc1": (1, 65536, True), "model.head_fc2": (1, 65536, True),
+    "model.standstill_speed": (0, 50, True),
+    "train.batch_size": (1, 100_000, True), "train.epochs": (1, 100_000, True),
+    "train.lr": (0, 10, False), "train.weight_decay": (0, 10, True),
+    "train.patience": (1, 100_000, True), "train.stop_weight": (0, 1e6, False),
+    "train.stop_weight_from_epoch": (1, 100_000, True), "train.overshoot_weight": (0, 1e6, False),
+    "train.seed": (0, 2**32 - 1, True), "train.threads": (1, 1024, True),
+    "train.augment_shift_px": (0, 256, True), "train.window_group": (1, 10_000, True),
+}
+# Dropout is a probability: 1 would drop everything.
+_BELOW_HIGH = {"model.lstm_dropout", "model.fc_dropout"}
+
+
+def _check_ranges(cfg: Config) -> None:
+    for key, (lo, hi, lo_inclusive) in RANGES.items():
+        sec, name = key.split(".")
+        value = getattr(getattr(cfg, sec), name)
+        for v in value if isinstance(value, tuple) else (value,):
+            above = v >= lo if lo_inclusive else v > lo
+            below = v < hi if key in _BELOW_HIGH else v <= hi
+            if not (math.isfinite(v) and above and below):
+                low = f">= {lo:g}" if lo_inclusive else f"> {lo:g}"
+                high = f"< {hi:g}" if key in _BELOW_HIGH else f"<= {hi:g}"
+                raise EdgetrajError(f"config: {key} must be {low} and {high} (got {v!r})")
+
+
 def validate(cfg: Config) -> None:
+    _check_ranges(cfg)
     d, m, t = cfg.data, cfg.model, cfg.train
     checks = [
-        (d.n_past >= 1, "data.n_past must be >= 1"),
-        (d.horizon >= 1, "data.horizon must be >= 1"),
-        (d.dt > 0, "data.dt must be > 0"),
         (d.image_width % 16 == 0 and d.image_height % 16 == 0,
          "data.image_width and image_height must be multiples of 16"),
         (len(d.split) == 3 and abs(sum(d.split) - 1) < 1e-6 and min(d.split) > 0,
          "data.split must be three positive fractions summing to 1"),
-        (d.split_blocks >= 1, "data.split_blocks must be >= 1"),
         (len(m.conv_channels) == len(m.conv_strides), "model.conv_channels and conv_strides differ in length"),
-        (1 <= m.lstm_layers <= 8, "model.lstm_layers must be 1..8"),
-        (0 <= m.lstm_dropout < 1 and 0 <= m.fc_dropout < 1, "dropouts must be in [0, 1)"),
         (m.prior in ("none", "ctrv", "cca"), "model.prior must be none, ctrv or cca"),
         (m.prior == "none" or m.odometry, f"model.prior = {m.prior} needs model.odometry = true"),
         (m.prior != "cca" or d.n_past >= 2, "model.prior = cca needs data.n_past >= 2 (two "
@@ -236,14 +277,9 @@ def validate(cfg: Config) -> None:
         (m.standstill_speed >= 0 and (m.standstill_speed == 0 or m.prior != "none"),
          "model.standstill_speed needs model.prior = ctrv or cca (and must be >= 0)"),
         (t.select in ("val_loss", "val_ade"), "train.select must be val_loss or val_ade"),
-        (t.stop_weight > 0, "train.stop_weight must be > 0"),
-        (t.stop_weight_from_epoch >= 1, "train.stop_weight_from_epoch must be >= 1"),
-        (t.overshoot_weight > 0, "train.overshoot_weight must be > 0"),
         (t.target_norm in ("per_output", "shared"), "train.target_norm must be per_output or shared"),
         (t.lr_schedule in ("constant", "cosine"), "train.lr_schedule must be constant or cosine"),
         (t.optimizer in ("adam", "nadam"), "train.optimizer must be adam or nadam"),
-        (t.batch_size >= 1 and t.epochs >= 1, "train.batch_size and train.epochs must be >= 1"),
-        (t.window_group >= 1, "train.window_group must be >= 1"),
     ]
     for ok, msg in checks:
         if not ok:

@@ -62,6 +62,9 @@ STANDING_STEP_M = 0.05
 # first frames read 21016 and -43944 m/s^2).
 IMU_OUTLIER_MS2 = 100.0
 TABLE_SUFFIXES = (".csv", ".tsv")
+# A gap between two frames longer than this is not a dropped frame but two drives in one
+# table: windows across it would pair a past with an unrelated future.
+MAX_TIME_GAP_S = 60.0
 
 
 @dataclass
@@ -212,12 +215,15 @@ def load_recording(path: str | Path, strict: bool = True) -> Recording:
     tags: list[frozenset[str]] | None = [] if has_tags else None
     names: list[str] = []
     for r, cells in enumerate(rows):
-        if len(cells) < len(header):
-            problems.append(Problem("short row", f"{len(cells)} fields, header has {len(header)}",
+        given = len(cells)
+        if given < len(header):
+            problems.append(Problem("short row", f"{given} fields, header has {len(header)}",
                                     r, fatal=True))
-            cells = cells + [""] * (len(header) - len(cells))
+            cells = cells + [""] * (len(header) - given)
         for c in (*NUMERIC_COLUMNS, "Frame") + (("yaw_deg",) if has_yaw else ()):
             raw = cells[col[c]].strip()
+            if col[c] >= given:  # a cell the short row lacks: reported once, as the short row
+                continue
             try:
                 v = float(raw)
             except ValueError:
@@ -230,13 +236,13 @@ def load_recording(path: str | Path, strict: bool = True) -> Recording:
         names.append(cells[col["ImageName"]].strip())
         if has_tags:
             tags.append(frozenset(t for t in cells[col["tags"]].strip().split(";") if t))
-        if not names[-1]:
+        if not names[-1] and col["ImageName"] < given:
             problems.append(Problem("no image name", "ImageName is empty", r, fatal=True))
 
     _validate(numeric, names, problems)
     rec = Recording(
         table_path=table,
-        frame=np.nan_to_num(numeric["Frame"], nan=-1).astype(np.int64),
+        frame=np.nan_to_num(numeric["Frame"], nan=-1, posinf=-1, neginf=-1).astype(np.int64),
         t=numeric["Timestamp"],
         x=numeric["x_vehicle_coordinates"], y=numeric["y_vehicle_coordinates"],
         z=numeric["z_vehicle_coordinates"],
@@ -258,20 +264,36 @@ def _validate(numeric: dict[str, np.ndarray], names: list[str], problems: list[P
     t = numeric["Timestamp"]
     for c in ("Timestamp", "x_vehicle_coordinates", "y_vehicle_coordinates"):
         for r in np.flatnonzero(~np.isfinite(numeric[c])):
-            if not any(p.row == r and p.kind == "not a number" for p in problems):
+            if not any(p.row == r and p.kind in ("not a number", "short row") for p in problems):
                 problems.append(Problem("NaN", f"{c} is not finite", int(r), fatal=True))
     for c in NUMERIC_COLUMNS[3:]:
         bad = np.flatnonzero(~np.isfinite(numeric[c]))
+        short = {p.row for p in problems if p.kind in ("short row", "not a number")}
         for r in bad:
+            if r in short:
+                continue
             problems.append(Problem("NaN", f"{c} is not finite", int(r), fatal=False))
     dt = np.diff(t)
     for r in np.flatnonzero(dt <= 0):
         problems.append(Problem("time not increasing",
-                                f"Timestamp {t[r + 1]!r} after {t[r]!r}", int(r + 1), fatal=True))
+                                f"Timestamp {float(t[r + 1])!r} after {float(t[r])!r}",
+                                int(r + 1), fatal=True))
+    for r in np.flatnonzero(dt > MAX_TIME_GAP_S):
+        problems.append(Problem("time gap", f"{float(dt[r]):.1f} s after the previous frame "
+                                f"(over {MAX_TIME_GAP_S:g} s: two drives in one table?)",
+                                int(r + 1), fatal=True))
+    for r in np.flatnonzero(numeric["speed_vehicle"] < 0):
+        problems.append(Problem("negative speed", f"speed_vehicle="
+                                f"{float(numeric['speed_vehicle'][r])!r} km/h", int(r), fatal=True))
     frames = numeric["Frame"]
     seen: dict[float, int] = {}
     for r, f in enumerate(frames):
-        if np.isfinite(f) and f in seen:
+        if not np.isfinite(f) or f != np.floor(f):
+            if not any(p.row == r and p.kind == "not a number" for p in problems):
+                problems.append(Problem("not a frame number", f"Frame={float(f)!r} is not a "
+                                        "whole number", r, fatal=True))
+            continue
+        if f in seen:
             problems.append(Problem("duplicate frame", f"Frame {int(f)} also at row {seen[f]}",
                                     r, fatal=True))
         seen.setdefault(f, r)
@@ -282,7 +304,8 @@ def _validate(numeric: dict[str, np.ndarray], names: list[str], problems: list[P
                                     r, fatal=True))
         seen_names.setdefault(name, r)
     acc = np.stack([numeric[f"imu_{a}"] for a in "XYZ"], axis=1)
-    for r in np.flatnonzero(np.nanmax(np.abs(acc), axis=1) > IMU_OUTLIER_MS2):
+    # NaN cells are reported above; nan_to_num keeps an all-NaN row from warning here
+    for r in np.flatnonzero(np.abs(np.nan_to_num(acc)).max(axis=1) > IMU_OUTLIER_MS2):
         problems.append(Problem("outlier", f"accelerometer {acc[r].round(1).tolist()} m/s^2 "
                                 f"(> {IMU_OUTLIER_MS2:g}; a sensor or spawn artefact)", int(r)))
     # A jump no car makes: faster than 50 m/s between frames.
