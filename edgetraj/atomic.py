@@ -3,6 +3,10 @@
 Every file edgetraj writes goes to a temporary name in the same folder and is renamed into
 place (rename is atomic on POSIX within one file system). Whole output folders (a recording,
 a run) are built in a sibling temporary folder and renamed at the end.
+
+Temporary names carry our marker and the writer's PID (`.NAME.edgetraj-PID-XXXX.tmp`), so a
+killed run's leftovers are recognised and removed by the next write to the same place, once
+that PID is gone; nobody else's files match.
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -22,12 +27,52 @@ def _umask() -> int:
     return mask
 
 
+def _temp_prefix(path: Path) -> str:
+    return f".{path.name}.edgetraj-{os.getpid()}-"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def sweep_stale_temps(path: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files and folders that killed edgetraj processes left beside
+    `path` (ours by name, their PID no longer running). Returns what was removed."""
+    path = Path(path)
+    pattern = re.compile(re.escape(f".{path.name}.edgetraj-") + r"(\d+)-[^/]*\.tmp$")
+    removed = []
+    try:
+        entries = list(path.parent.iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        m = pattern.match(entry.name)
+        if not m or int(m.group(1)) == os.getpid() or _alive(int(m.group(1))):
+            continue
+        try:
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+            removed.append(entry)
+        except OSError:
+            pass  # not ours to force: a leftover we cannot remove is left as it is
+    return removed
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside `path`; on success rename it to `path`, else delete it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    sweep_stale_temps(path)
+    fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(path), suffix=".tmp", dir=path.parent)
     os.close(fd)
     tmp = Path(tmp)
     tmp.chmod(0o666 & ~_umask())  # mkstemp makes 0600; artefacts get the usual permissions
@@ -61,6 +106,17 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def temp_directory(beside: str | os.PathLike) -> Path:
+    """A new temporary folder named for `beside` (swept like the others once its writer is
+    gone); the caller renames or removes it."""
+    beside = Path(beside)
+    beside.parent.mkdir(parents=True, exist_ok=True)
+    sweep_stale_temps(beside)
+    tmp = Path(tempfile.mkdtemp(prefix=_temp_prefix(beside), suffix=".tmp", dir=beside.parent))
+    tmp.chmod(0o777 & ~_umask())  # mkdtemp makes 0700
+    return tmp
+
+
 @contextlib.contextmanager
 def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
     """Build a folder in a temporary sibling and move it to `path` when the block succeeds.
@@ -75,9 +131,7 @@ def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterat
         raise EdgetrajError(f"{path}: exists and is not a folder")
     if path.is_dir() and any(path.iterdir()) and not overwrite:
         raise EdgetrajError(f"{path}: folder is not empty (pass --overwrite to replace it)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
-    tmp.chmod(0o777 & ~_umask())  # mkdtemp makes 0700
+    tmp = temp_directory(path)
     try:
         yield tmp
         if path.exists():
