@@ -18,17 +18,11 @@ import pytest
 from click.testing import CliRunner
 from onnx import TensorProto, helper
 
-from edgetraj.bench.harness import (
-    InputPool,
-    Runner,
-    format_markdown,
-    format_table,
-    interleave,
-    latency_stats,
-    per_round_ratio_median,
-    pin_cores,
-    run_bench,
-)
+from edgetraj.bench.harness import format_markdown, format_table, run_bench
+from edgetraj.bench.inputs import InputPool
+from edgetraj.bench.pinning import pin_cores
+from edgetraj.bench.stats import latency_stats, per_round_ratio_median
+from edgetraj.bench.timing import Runner, interleave
 from edgetraj.cli import cli
 from edgetraj.errors import EdgetrajError
 
@@ -159,7 +153,7 @@ def test_step_model_is_timed_as_one_push_with_its_state_fed_back(models):
     with pytest.raises(EdgetrajError, match="batch fixed at 1"):
         run_bench([models["step.int8"]], batch=2, **FAST)
     # the runner really feeds the state back: the trajectory changes with the frames' past
-    from edgetraj.bench.harness import step_runner
+    from edgetraj.bench.runners import step_runner
     from edgetraj.runtime.session import make_session
 
     pool = InputPool(1)

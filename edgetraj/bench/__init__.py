@@ -1,1 +1,2 @@
-"""Latency benchmarks: interleaved, pinned, side by side (harness.py). Torch-free."""
+"""Latency benchmarks: interleaved, pinned, side by side. Torch-free. The entry point is
+harness.run_bench; docs/bench.md maps the modules beside it."""

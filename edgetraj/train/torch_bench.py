@@ -8,7 +8,8 @@ import sys
 from functools import partial
 from pathlib import Path
 
-from edgetraj.bench.harness import InputPool, Runner
+from edgetraj.bench.inputs import InputPool
+from edgetraj.bench.timing import Runner
 
 
 def torch_runner(run, threads: int, batch: int, pool: InputPool) -> Runner:
