@@ -5,8 +5,11 @@ fast anything is (speed goals live in benchmarks/)."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
+import platform
+import re
 import subprocess
 import sys
 import threading
@@ -167,6 +170,24 @@ def test_step_model_is_timed_as_one_push_with_its_state_fed_back(models):
 # --------------------------------------------------------------------------- JSON keys
 
 
+# docs/bench.md lists these: written out here, not imported, so a dropped flag shows
+DOCUMENTED_CPU_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_tile",
+                        "amx_int8", "amx_bf16")
+
+
+def _proc_cpuinfo() -> dict:
+    """The first CPU's 'model name' and 'flags' (as a set), parsed here on their own."""
+    text = Path("/proc/cpuinfo").read_text()
+    out: dict = {"flags": set()}
+    model = re.search(r"^model name\s*:\s*(.*)$", text, re.M)
+    if model:
+        out["model name"] = model.group(1).strip()
+    flags = re.search(r"^flags\s*:(.*)$", text, re.M)
+    if flags:
+        out["flags"] = set(flags.group(1).split())
+    return out
+
+
 STAT_KEYS = {"p50_ms", "p90_ms", "p99_ms", "mean_ms", "std_ms", "min_ms", "max_ms", "runs",
              "throughput_per_s", "ratio_p50", "ratio_per_round_median", "name", "kind"}
 
@@ -185,9 +206,21 @@ def test_result_keys_and_environment(models):
     assert set(r["memory"]) >= {"peak_rss_mb", "rss_after_warmup_mb", "rss_end_mb",
                                 "rss_growth_after_warmup_mb"}
     env = r["environment"]
-    assert {"avx512_vnni", "amx_int8"} <= set(env["cpu"]["flags"])
+    cpuinfo = _proc_cpuinfo()
+    assert env["cpu"]["flags"] == {f: f in cpuinfo["flags"] for f in DOCUMENTED_CPU_FLAGS}
+    if "model name" in cpuinfo:
+        assert env["cpu"]["model"] == cpuinfo["model name"]
     assert env["cores_used"] == sorted(os.sched_getaffinity(0))[:1]
-    assert env["onnxruntime"] and env["threads"] == 1
+    assert env["machine_cores"] == os.cpu_count() and env["threads"] == 1
+    import onnxruntime
+
+    assert env["onnxruntime"] == onnxruntime.__version__
+    assert env["python"] == platform.python_version() and env["numpy"] == np.__version__
+    assert env["edgetraj"] == importlib.metadata.version("edgetraj")
+    assert env["thread_env"] == {k: v for k, v in os.environ.items()
+                                 if k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS",
+                                          "OMP_WAIT_POLICY")}
+    assert isinstance(env["load_average_1m"], float) and env["load_average_1m"] >= 0
     assert r["settings"]["batch"] == 2 and r["settings"]["threads"] == 1
     json.dumps(r)  # JSON-ready as returned
     table, md = format_table(r), format_markdown(r)
@@ -250,54 +283,85 @@ def test_threads_below_one_is_an_error(models, threads):
 
 
 def test_more_threads_than_cores_is_an_error(models):
-    n = len(os.sched_getaffinity(0))
-    with pytest.raises(EdgetrajError, match=f"only {n} core"):
-        run_bench([models["model.fp32"]], threads=n + 1, **FAST)
-    assert os.sched_getaffinity(0) == set(sorted(os.sched_getaffinity(0)))
+    before = os.sched_getaffinity(0)
+    with pytest.raises(EdgetrajError, match=f"only {len(before)} core"):
+        run_bench([models["model.fp32"]], threads=len(before) + 1, **FAST)
+    assert os.sched_getaffinity(0) == before
+
+
+def test_affinity_is_restored_when_a_model_fails_after_pinning(models, odd_models):
+    """The second model is refused after the process was pinned to one core: every thread,
+    the caller and one made before the bench, gets its affinity back."""
+    before = os.sched_getaffinity(0)
+    if len(before) < 2:
+        pytest.skip("pinning to one core changes nothing on a one-core process")
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait, daemon=True)
+    other.start()
+    try:
+        with pytest.raises(EdgetrajError, match="not a window model"):
+            run_bench([models["model.fp32"], odd_models["float_input"]], threads=1, **FAST)
+        assert os.sched_getaffinity(0) == before
+        assert os.sched_getaffinity(other.native_id) == before
+    finally:
+        stop.set()
 
 
 # --------------------------------------------------------------------------- bad input
 
 
-def test_bad_models(models, odd_models, tmp_path):
-    cases = [
-        ([odd_models["float_input"]], {}, "not a window model"),
-        ([models["encoder.fp32"]], {}, "not a window model"),  # rank-4 frame model
-        ([odd_models["fixed_batch"]], {"batch": 2}, "fixed at 1; use --batch 1"),
-        ([odd_models["symbolic_hw"]], {}, "symbolic"),
-        ([tmp_path / "missing.onnx"], {}, "not found"),
-        ([], {}, "nothing to benchmark"),
-        ([models["model.fp32"]], {"runs": 0}, "--runs"),
-        ([models["model.fp32"]], {"batch": 0}, "--batch"),
-    ]
-    for paths, kw, msg in cases:
-        with pytest.raises(EdgetrajError, match=msg):
-            run_bench(paths, **{**FAST, **kw})
+@pytest.fixture
+def model_path(models, odd_models, tmp_path):
+    """A test model by name: an exported one ("model.fp32"), a hand-built odd one
+    ("odd:float_input") or a file that does not exist ("missing")."""
+    def path(name: str) -> Path:
+        if name == "missing":
+            return tmp_path / "missing.onnx"
+        return odd_models[name[4:]] if name.startswith("odd:") else models[name]
+    return path
 
 
-def test_bad_streaming_pairs(models, odd_models):
-    enc, tmp = models["encoder.fp32"], models["temporal.fp32"]
-    for pair, msg in [((enc, odd_models["temporal7"]), "feature size mismatch"),
-                      ((tmp, enc), "not a streaming encoder"),
-                      ((enc, enc), "not a temporal head"),
-                      ((models["model.fp32"], tmp), "not a streaming encoder"),
-                      ((enc,), "ENCODER TEMPORAL")]:
-        with pytest.raises(EdgetrajError, match=msg):
-            run_bench([], streaming=pair, **FAST)
+@pytest.mark.parametrize("names, kw, msg", [
+    (["odd:float_input"], {}, "not a window model"),
+    (["encoder.fp32"], {}, "not a window model"),  # rank-4 frame model
+    (["odd:fixed_batch"], {"batch": 2}, "fixed at 1; use --batch 1"),
+    (["odd:symbolic_hw"], {}, "symbolic"),
+    (["missing"], {}, "not found"),
+    ([], {}, "nothing to benchmark"),
+    (["model.fp32"], {"runs": 0}, "--runs"),
+    (["model.fp32"], {"batch": 0}, "--batch"),
+])
+def test_bad_models(model_path, names, kw, msg):
+    with pytest.raises(EdgetrajError, match=msg):
+        run_bench([model_path(n) for n in names], **{**FAST, **kw})
 
 
-def test_cli_bad_input_is_one_line_exit_2(models, odd_models):
-    runner = CliRunner()
-    for args in (["bench", str(models["model.fp32"]), "--threads", "0"],
-                 ["bench", str(models["model.fp32"]), "--threads", "99"],
-                 ["bench", str(odd_models["float_input"])],
-                 ["bench", "--streaming", str(models["encoder.fp32"]),
-                  str(odd_models["temporal7"])]):
-        res = runner.invoke(cli, args)
-        assert res.exit_code == 2, (args, res.output)
-        lines = res.output.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("edgetraj: error:"), res.output
-        assert "Traceback" not in res.output
+@pytest.mark.parametrize("pair, msg", [
+    (("encoder.fp32", "odd:temporal7"), "feature size mismatch"),
+    (("temporal.fp32", "encoder.fp32"), "not a streaming encoder"),
+    (("encoder.fp32", "encoder.fp32"), "not a temporal head"),
+    (("model.fp32", "temporal.fp32"), "not a streaming encoder"),
+    (("encoder.fp32",), "ENCODER TEMPORAL"),
+])
+def test_bad_streaming_pairs(model_path, pair, msg):
+    with pytest.raises(EdgetrajError, match=msg):
+        run_bench([], streaming=tuple(model_path(n) for n in pair), **FAST)
+
+
+@pytest.mark.parametrize("args", [
+    ["model.fp32", "--threads", "0"],
+    ["model.fp32", "--threads", "99"],
+    ["odd:float_input"],
+    ["--streaming", "encoder.fp32", "odd:temporal7"],
+])
+def test_cli_bad_input_is_one_line_exit_2(model_path, args):
+    args = ["bench"] + [a if a.startswith("-") or a.isdigit() else str(model_path(a))
+                        for a in args]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 2, (args, res.output)
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("edgetraj: error:"), res.output
+    assert "Traceback" not in res.output
 
 
 # --------------------------------------------------------------------------- CLI, torch
