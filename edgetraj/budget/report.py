@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import os
 
-from edgetraj.budget.counter import CONVENTION, count_model
+from edgetraj.budget.costs import CONVENTION
+from edgetraj.budget.counter import count_model
 from edgetraj.budget.devices import DEFAULT_DEVICE, load_device
 from edgetraj.budget.load import DEFAULT_MAX_BYTES
 from edgetraj.budget.verdict import combine, verdict
@@ -24,45 +25,46 @@ def budget(model: str | os.PathLike, device: str = DEFAULT_DEVICE, fps: float = 
     out["decided_by"] = "window"
     out["within_budget_overall"] = out["within_budget"]
     if streaming:
-        enc = count_model(streaming[0], **kw)
-        tmp = count_model(streaming[1], **kw)
-        frame = verdict(combine([enc, tmp], "per-frame (encoder + temporal step)"), dev, fps,
-                        per_layer)
-        frame["encoder"] = verdict(enc, dev, fps)
-        frame["temporal"] = verdict(tmp, dev, fps)
+        encoder = count_model(streaming[0], **kw)
+        temporal = count_model(streaming[1], **kw)
+        frame = verdict(combine([encoder, temporal], "per-frame (encoder + temporal step)"),
+                        dev, fps, per_layer)
+        frame["encoder"] = verdict(encoder, dev, fps)
+        frame["temporal"] = verdict(temporal, dev, fps)
         out["streaming"] = frame
         out["decided_by"] = "streaming"
         out["within_budget_overall"] = frame["within_budget"]
     return out
 
 
-def _n(x) -> str:
+def _num(x: int) -> str:
+    """An integer with thousands separators."""
     return f"{x:,}"
 
 
-def _mb(x) -> str:
+def _format_bytes(x: int) -> str:
     return f"{x:,} B ({x / 2**20:.2f} MiB)"
 
 
-def _ms(s) -> str:
-    return f"{s * 1e3:.4g} ms"
+def _format_ms(seconds: float) -> str:
+    return f"{seconds * 1e3:.4g} ms"
 
 
 def _block(r: dict, title: str) -> list[str]:
     dev = r["device_profile"]
     cov = r["int8_coverage"] * 100
-    kinds = " · ".join(f"{k} {_n(v)}" for k, v in r["macs_by_kind"].items()) or "none"
-    wby = ", ".join(f"{k} {_n(v)}" for k, v in r["weight_bytes_by_dtype"].items())
+    kinds = " · ".join(f"{k} {_num(v)}" for k, v in r["macs_by_kind"].items()) or "none"
+    wby = ", ".join(f"{k} {_num(v)}" for k, v in r["weight_bytes_by_dtype"].items())
     lines = [
         f"{title}: {r['model']}  (batch {r['batch']}, opset {r['opset']})",
-        f"  core MACs          {_n(r['total_macs'])}  (int8 {_n(r['int8_macs'])} = {cov:.1f} %,"
-        f" fp32 {_n(r['fp32_macs'])}, other {_n(r['other_macs'])})",
+        f"  core MACs          {_num(r['total_macs'])}  (int8 {_num(r['int8_macs'])} = "
+        f"{cov:.1f} %, fp32 {_num(r['fp32_macs'])}, other {_num(r['other_macs'])})",
         f"    by kind          {kinds}",
-        f"  elementwise ops    {_n(r['elementwise_ops'])}",
-        f"  ops (2*MACs + ew)  {_n(r['total_ops'])}",
-        f"  params             {_n(r['params'])}",
-        f"  weights            {_mb(r['weight_bytes'])}  [{wby}]",
-        f"  peak activations   {_mb(r['peak_activation_bytes'])}  (at {r['peak_at']})",
+        f"  elementwise ops    {_num(r['elementwise_ops'])}",
+        f"  ops (2*MACs + ew)  {_num(r['total_ops'])}",
+        f"  params             {_num(r['params'])}",
+        f"  weights            {_format_bytes(r['weight_bytes'])}  [{wby}]",
+        f"  peak activations   {_format_bytes(r['peak_activation_bytes'])}  (at {r['peak_at']})",
     ]
     if r["unknown_size_tensors"]:
         lines.append(f"  WARNING: {r['unknown_size_tensors']} tensors of unknown size are not in "
@@ -74,21 +76,21 @@ def _block(r: dict, title: str) -> list[str]:
         lines.append(f"  UNKNOWN OPS, NOT COUNTED: {', '.join(sorted(set(r['unknown_ops'])))}"
                      " -- every figure below is a lower bound")
     if dev["peak_int8_tops"] > 0:
-        lines.append(f"  on accelerator     {_n(r['accelerator_macs'])} MACs, "
-                     f"{_n(r['accelerator_ops'])} ops at {dev['peak_int8_tops']:g} TOPS x "
-                     f"{dev['utilisation']:g} -> {_ms(r['accelerator_time_s'])}")
-    fb = ", ".join(f"{k} {_n(v)}" for k, v in list(r["fallback_ops_by_op"].items())[:6])
+        lines.append(f"  on accelerator     {_num(r['accelerator_macs'])} MACs, "
+                     f"{_num(r['accelerator_ops'])} ops at {dev['peak_int8_tops']:g} TOPS x "
+                     f"{dev['utilisation']:g} -> {_format_ms(r['accelerator_time_s'])}")
+    fb = ", ".join(f"{k} {_num(v)}" for k, v in list(r["fallback_ops_by_op"].items())[:6])
     lines += [
-        f"  on host CPU        {_n(r['fallback_ops'])} ops ({fb or 'none'}) at "
+        f"  on host CPU        {_num(r['fallback_ops'])} ops ({fb or 'none'}) at "
         f"{dev['host_cpu_gops']:g}/{dev['host_cpu_gops_int8']:g} GOPS fp32/int8 -> "
-        f"{_ms(r['host_cpu_time_s'])}",
-        f"  time / inference   {_ms(r['time_per_inference_s'])}  (frame budget "
-        f"{_ms(r['frame_budget_s'])} at {r['fps']:g} fps, headroom {r['headroom'] * 100:.1f} %,"
-        f" max {r['max_fps'] or float('inf'):.4g} fps)",
+        f"{_format_ms(r['host_cpu_time_s'])}",
+        f"  time / inference   {_format_ms(r['time_per_inference_s'])}  (frame budget "
+        f"{_format_ms(r['frame_budget_s'])} at {r['fps']:g} fps, headroom "
+        f"{r['headroom'] * 100:.1f} %, max {r['max_fps'] or float('inf'):.4g} fps)",
         f"  required TOPS      {r['required_tops']:.4g} at {r['fps']:g} fps (device effective "
         f"{r['device_effective_tops']:.4g})",
-        f"  weights / flash    {_n(r['weight_bytes'])} / {_n(r['flash_bytes'])} B",
-        f"  activations / SRAM {_n(r['peak_activation_bytes'])} / {_n(r['sram_bytes'])} B",
+        f"  weights / flash    {_num(r['weight_bytes'])} / {_num(r['flash_bytes'])} B",
+        f"  activations / SRAM {_num(r['peak_activation_bytes'])} / {_num(r['sram_bytes'])} B",
         "  verdict            " + ("WITHIN BUDGET" if r["within_budget"] else
                                    "OVER BUDGET: " + "; ".join(r["over_budget"])),
     ]

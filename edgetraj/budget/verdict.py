@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from edgetraj.budget.counter import Count, NodeCount
+from edgetraj.budget.costs import Count, NodeCount
 from edgetraj.budget.devices import Device
 from edgetraj.errors import EdgetrajError
 
@@ -113,7 +113,10 @@ def combine(counts: list[Count], name: str) -> Count:
         for k, v in c.weight_bytes_by_dtype.items():
             by[k] = by.get(k, 0) + v
     peak = max(counts, key=lambda c: c.peak_activation_bytes)
-    return Count(name, counts[0].batch, nodes, sum(c.weight_bytes for c in counts), by,
-                 peak.peak_activation_bytes, f"{peak.model}:{peak.peak_at}",
-                 [u for c in counts for u in c.unknown_ops],
-                 sum(c.unknown_size_tensors for c in counts), counts[0].opset)
+    return Count(model=name, batch=counts[0].batch, nodes=nodes,
+                 weight_bytes=sum(c.weight_bytes for c in counts), weight_bytes_by_dtype=by,
+                 peak_activation_bytes=peak.peak_activation_bytes,
+                 peak_at=f"{peak.model}:{peak.peak_at}",
+                 unknown_ops=[u for c in counts for u in c.unknown_ops],
+                 unknown_size_tensors=sum(c.unknown_size_tensors for c in counts),
+                 opset=counts[0].opset)
