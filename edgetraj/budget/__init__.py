@@ -6,7 +6,7 @@ device at a frame rate. Only onnx, numpy and the standard library: never torch.
     result = verdict(count, load_device("ethos-u55-256"), fps=10)
 
 Where things are: counter.py walks the graph, handlers.py holds one function per op type
-(HANDLERS), graph.py the node context a handler sees (Ctx), costs.py the
+(HANDLERS, register_handler), graph.py the node context a handler sees (Ctx), costs.py the
 results (Cost, NodeCount, Count), memory.py weight bytes and peak activations, shapes.py
 shape inference, load.py the safe loading, devices.py and verdict.py the judgement,
 report.py the whole report and its text form.
@@ -16,10 +16,10 @@ from edgetraj.budget.costs import CONVENTION, Cost, Count, NodeCount
 from edgetraj.budget.counter import count_model
 from edgetraj.budget.devices import DEFAULT_DEVICE, Device, load_device, shipped_devices
 from edgetraj.budget.graph import Ctx
-from edgetraj.budget.handlers import HANDLERS, Handler
+from edgetraj.budget.handlers import HANDLERS, Handler, register_handler
 from edgetraj.budget.report import budget, format_report
 from edgetraj.budget.verdict import combine, verdict
 
 __all__ = ["CONVENTION", "DEFAULT_DEVICE", "HANDLERS", "Cost", "Count", "Ctx", "Device",
            "Handler", "NodeCount", "budget", "combine", "count_model", "format_report",
-           "load_device", "shipped_devices", "verdict"]
+           "load_device", "register_handler", "shipped_devices", "verdict"]

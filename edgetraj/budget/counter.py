@@ -31,7 +31,7 @@ import onnx.inliner
 
 from edgetraj.budget.costs import CONVENTION, Cost, Count, NodeCount
 from edgetraj.budget.graph import FLOATS, Ctx, Graph, ShapeUnknown, itemsize
-from edgetraj.budget.handlers import CANONICAL, HANDLERS, Handler
+from edgetraj.budget.handlers import CANONICAL, HANDLERS, Handler, check_handlers
 from edgetraj.budget.load import DEFAULT_MAX_BYTES, load_model
 from edgetraj.budget.memory import peak_activation, weight_bytes
 from edgetraj.budget.shapes import infer_shapes, shapes_from_onnxruntime
@@ -168,9 +168,10 @@ def _count_node(ctx: Ctx, handler: Handler, label: str, op: str) -> NodeCount:
 
 
 def count_graph(model: onnx.ModelProto, shapes: dict, name: str = "model", batch: int = 1,
-                allow_unknown: bool = False) -> Count:
-    """Count `model` with the tensor `shapes` given."""
-    table = HANDLERS
+                allow_unknown: bool = False,
+                handlers: Mapping[str, Handler] | None = None) -> Count:
+    """Count `model` with the tensor `shapes` given; `handlers` add to or override HANDLERS."""
+    table = {**HANDLERS, **handlers} if handlers else HANDLERS
     g = Graph(model, shapes)
     rows, unknown_ops = [], []
     for k, node in enumerate(g.nodes):
@@ -212,8 +213,14 @@ def _effective_batch(model: onnx.ModelProto, shapes: dict, batch: int) -> int:
 
 
 def count_model(path: str | os.PathLike, batch: int = 1, dims: dict[str, int] | None = None,
-                allow_unknown: bool = False, max_bytes: int = DEFAULT_MAX_BYTES) -> Count:
-    """Count one inference of the ONNX model at `path` at batch size `batch`."""
+                allow_unknown: bool = False, max_bytes: int = DEFAULT_MAX_BYTES,
+                handlers: Mapping[str, Handler] | None = None) -> Count:
+    """Count one inference of the ONNX model at `path` at batch size `batch`.
+
+    `handlers` maps op types to functions `(ctx) -> Cost` used for this count only, before
+    the built-in HANDLERS (see budget/handlers.py and docs/budget.md, Custom handlers)."""
+    if handlers:
+        check_handlers(handlers)
     model = load_model(path, max_bytes)
     try:
         model = onnx.inliner.inline_local_functions(model) if model.functions else model
@@ -222,14 +229,15 @@ def count_model(path: str | os.PathLike, batch: int = 1, dims: dict[str, int] | 
     shapes = infer_shapes(path, model, batch, dims)
     batch = _effective_batch(model, shapes, batch)
     try:
-        return count_graph(model, shapes, str(Path(path)), batch, allow_unknown)
+        return count_graph(model, shapes, str(Path(path)), batch, allow_unknown, handlers)
     except ShapeUnknown:
         pass
     # onnx could not infer a shape the count needs: ask onnxruntime (it knows contrib ops)
     extra = {k: v for k, v in shapes_from_onnxruntime(path, model, batch, dims, max_bytes)
              .items() if shapes.get(k, (0, None))[1] is None}
     try:
-        count = count_graph(model, shapes | extra, str(Path(path)), batch, allow_unknown)
+        count = count_graph(model, shapes | extra, str(Path(path)), batch, allow_unknown,
+                            handlers)
     except ShapeUnknown as e:
         tensor, label, op = e.args
         raise EdgetrajError(

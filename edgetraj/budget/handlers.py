@@ -1,5 +1,6 @@
 """One small counting function per op type, fvcore-style: `HANDLERS` maps an op type to a
-function `(ctx: Ctx) -> Cost`. Adding an op is adding one function here.
+function `(ctx: Ctx) -> Cost`. Adding an op is adding one function here; a caller can add or
+override one with `register_handler` or `count_model(..., handlers={...})`.
 
 Keys are bare op types for the default domains ("", ai.onnx, com.microsoft and its nchwc
 layouts: "QGemm" serves com.microsoft.QGemm), or domain-qualified for any other domain
@@ -10,10 +11,11 @@ docs/budget.md, Counting convention.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 from edgetraj.budget.costs import Cost
 from edgetraj.budget.graph import Ctx
+from edgetraj.errors import EdgetrajError
 
 Handler = Callable[[Ctx], Cost]
 HANDLERS: dict[str, Handler] = {}
@@ -26,6 +28,22 @@ def handles(*op_types: str):
             HANDLERS[op] = fn
         return fn
     return deco
+
+
+def check_handlers(handlers: Mapping[str, Handler]) -> None:
+    for op, fn in handlers.items():
+        if not isinstance(op, str) or not op:
+            raise EdgetrajError(f"handlers: {op!r} is not an op type name")
+        if not callable(fn):
+            raise EdgetrajError(f"handlers[{op!r}]: not a function (got {type(fn).__name__})")
+
+
+def register_handler(op_type: str, handler: Handler) -> Handler:
+    """Count `op_type` with `handler` in every later count, replacing a built-in handler of
+    the same name. Returns the handler (so it can be used as a decorator's body)."""
+    check_handlers({op_type: handler})
+    HANDLERS[op_type] = handler
+    return handler
 
 
 # --- convolutions -----------------------------------------------------------------------

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 
 from edgetraj.budget.costs import CONVENTION
 from edgetraj.budget.counter import count_model
 from edgetraj.budget.devices import DEFAULT_DEVICE, load_device
+from edgetraj.budget.handlers import Handler
 from edgetraj.budget.load import DEFAULT_MAX_BYTES
 from edgetraj.budget.verdict import combine, verdict
 
@@ -14,12 +16,14 @@ from edgetraj.budget.verdict import combine, verdict
 def budget(model: str | os.PathLike, device: str = DEFAULT_DEVICE, fps: float = 10.0,
            batch: int = 1, dims: dict[str, int] | None = None, allow_unknown: bool = False,
            max_bytes: int = DEFAULT_MAX_BYTES, streaming: tuple | None = None,
-           per_layer: bool = False) -> dict:
+           per_layer: bool = False, handlers: Mapping[str, Handler] | None = None) -> dict:
     """The whole report. Top-level keys are the window model's verdict; with `streaming`
     (encoder, temporal) a `streaming` key holds the per-frame verdict (one encoder call +
-    one temporal step), which then decides `decided_by`/`within_budget_overall`."""
+    one temporal step), which then decides `decided_by`/`within_budget_overall`.
+    `handlers` add or override op handlers for these counts (see count_model)."""
     dev = load_device(device)
-    kw = dict(batch=batch, dims=dims, allow_unknown=allow_unknown, max_bytes=max_bytes)
+    kw = dict(batch=batch, dims=dims, allow_unknown=allow_unknown, max_bytes=max_bytes,
+              handlers=handlers)
     count = count_model(model, **kw)
     out = verdict(count, dev, fps, per_layer)
     out["decided_by"] = "window"
