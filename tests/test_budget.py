@@ -10,6 +10,7 @@ import pickle
 import subprocess
 import sys
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,6 @@ from click.testing import CliRunner
 from onnx import TensorProto, helper, numpy_helper
 
 from edgetraj.budget import (
-    HANDLERS,
     combine,
     count_model,
     load_device,
@@ -91,12 +91,7 @@ def test_einsum(tmp_path, equation, shapes, macs):
     assert count_model(path).total_macs == macs
 
 
-def test_every_handler_is_small_and_registered():
-    for op in ("Conv", "QLinearConv", "ConvInteger", "Gemm", "QGemm", "MatMul",
-               "QLinearMatMul", "MatMulInteger", "DynamicQuantizeMatMul", "LSTM",
-               "DynamicQuantizeLSTM", "GRU", "FusedConv", "QLinearAdd",
-               "QLinearGlobalAveragePool", "QuantizeLinear", "DequantizeLinear"):
-        assert callable(HANDLERS[op]), op
+# every handler on a tiny node, and callers' own handlers: test_budget_handlers.py
 
 
 # --- unknown ops: an error that names them, or a loud unknown row -------------------------------
@@ -301,23 +296,30 @@ def test_external_data_symlink_out_of_folder_and_short_file(tmp_path):
         count_model(path)
 
 
-def test_non_onnx_files_are_refused_in_one_line(tmp_path):
+@pytest.mark.parametrize("name, words", [
+    ("text.onnx", "text file"),
+    ("pickle.onnx", "pickle"),
+    ("zip.onnx", "zip"),
+    ("empty.onnx", "empty"),
+    ("truncated.onnx", "not an ONNX model"),
+])
+def test_non_onnx_files_are_refused_in_one_line(tmp_path, name, words):
     good = conv_model(tmp_path / "good.onnx").read_bytes()
-    cases = {
-        "text.onnx": (b"this is not a model\n", "text file"),
-        "pickle.onnx": (pickle.dumps({"weights": [1, 2, 3]}), "pickle"),
-        "zip.onnx": (b"PK\x03\x04" + b"\0" * 40, "zip"),
-        "empty.onnx": (b"", "empty"),
-        "truncated.onnx": (good[: len(good) // 2], "not an ONNX model"),
-    }
-    for name, (data, words) in cases.items():
-        p = tmp_path / name
-        p.write_bytes(data)
-        with pytest.raises(EdgetrajError, match=words):
-            count_model(p)
-        r = CliRunner().invoke(cli, ["budget", str(p)])
-        assert r.exit_code == 2, name
-        assert len(r.output.strip().splitlines()) == 1 and name in r.output, r.output
+    data = {"text.onnx": b"this is not a model\n",
+            "pickle.onnx": pickle.dumps({"weights": [1, 2, 3]}),
+            "zip.onnx": b"PK\x03\x04" + b"\0" * 40,
+            "empty.onnx": b"",
+            "truncated.onnx": good[: len(good) // 2]}[name]
+    p = tmp_path / name
+    p.write_bytes(data)
+    with pytest.raises(EdgetrajError, match=words):
+        count_model(p)
+    r = CliRunner().invoke(cli, ["budget", str(p)])
+    assert r.exit_code == 2
+    assert len(r.output.strip().splitlines()) == 1 and name in r.output, r.output
+
+
+def test_missing_file_is_refused(tmp_path):
     with pytest.raises(EdgetrajError, match="no such file"):
         count_model(tmp_path / "absent.onnx")
 
@@ -332,16 +334,17 @@ def test_size_bound_is_checked_before_reading(tmp_path):
 
 # --- devices ---------------------------------------------------------------------------------
 
-def test_shipped_devices_load_and_cite_sources():
-    names = shipped_devices()
-    for want in ("generic-npu-1tops", "ethos-u55-256", "ethos-u65-512", "k210-kpu",
-                 "rpi4-cpu"):
-        assert want in names
-    for name in names:
-        dev = load_device(name)
-        text = Path(dev.source).read_text()
-        assert "Source" in text or "source" in text, name
-        assert dev.sram_bytes > 0 and dev.flash_bytes > 0 and dev.cpu_gops > 0
+@pytest.mark.parametrize("name", shipped_devices())
+def test_shipped_device_loads_and_cites_its_source(name):
+    dev = load_device(name)
+    text = Path(dev.source).read_text()
+    assert "Source" in text or "source" in text
+    assert dev.sram_bytes > 0 and dev.flash_bytes > 0 and dev.cpu_gops > 0
+
+
+def test_shipped_devices_and_their_figures():
+    assert {"generic-npu-1tops", "ethos-u55-256", "ethos-u65-512", "k210-kpu",
+            "rpi4-cpu"} <= set(shipped_devices())
     u55, u65 = load_device("ethos-u55-256"), load_device("ethos-u65-512")
     assert u55.peak_int8_tops == pytest.approx(256 * 2 * 400e6 / 1e12)
     assert u65.peak_int8_tops == pytest.approx(512 * 2 * 1e9 / 1e12)
@@ -370,12 +373,17 @@ flash_bytes = {fields['flash_bytes']}
     return p
 
 
-def test_user_device_file_and_bad_fields(tmp_path):
+@pytest.mark.parametrize("field, value, message", [
+    ("utilisation", "1.5", r"\[accelerator\] utilisation: must be at most 1"),
+    ("sram_bytes", '"lots"', r"\[memory\] sram_bytes: must be int"),
+])
+def test_bad_device_field_is_named(tmp_path, field, value, message):
+    with pytest.raises(EdgetrajError, match=message):
+        load_device(_device_file(tmp_path, **{field: value}))
+
+
+def test_user_device_file_bad_toml_and_unknown_name(tmp_path):
     assert load_device(_device_file(tmp_path)).name == "mine"
-    with pytest.raises(EdgetrajError, match=r"\[accelerator\] utilisation: must be at most 1"):
-        load_device(_device_file(tmp_path, utilisation="1.5"))
-    with pytest.raises(EdgetrajError, match=r"\[memory\] sram_bytes: must be int"):
-        load_device(_device_file(tmp_path, sram_bytes='"lots"'))
     bad = tmp_path / "bad.toml"
     bad.write_text("name = [")
     with pytest.raises(EdgetrajError, match="not valid TOML"):
@@ -458,14 +466,19 @@ def test_over_budget_names_each_limit(tmp_path):
     assert ok["within_budget"] and ok["over_budget"] == []
 
 
+@pytest.mark.parametrize("k", [3, 5])
+def test_fp32_convs_never_run_on_an_int8_kpu(tmp_path, k):
+    c = count_model(conv_model(tmp_path / "m.onnx", k=k))
+    assert verdict(c, load_device("k210-kpu"))["accelerator_macs"] == 0
+
+
 def test_kernel_size_limit_sends_conv_to_host(tmp_path):
     k210 = load_device("k210-kpu")
-    c3 = count_model(conv_model(tmp_path / "k3.onnx", k=3))
-    c5 = count_model(conv_model(tmp_path / "k5.onnx", k=5))
-    for c in (c3, c5):  # FP32 convs never run on an int8 KPU
-        assert verdict(c, k210)["accelerator_macs"] == 0
     q = count_model(_qdq_conv_lstm(tmp_path))
     assert verdict(q, k210)["accelerator_macs"] == CONV_MACS  # int8 3x3: on the KPU
+    assert q.nodes[[n.name for n in q.nodes].index("conv")].conv_kernel == [3, 3]
+    small = replace(k210, conv_kernel_sizes=(1,))  # the same conv on a 1x1-only KPU
+    assert verdict(q, small)["accelerator_macs"] == 0
 
 
 def test_combine_for_streaming(tmp_path):
@@ -481,14 +494,14 @@ def test_combine_for_streaming(tmp_path):
 
 def test_cli_json_keys_exit_codes_per_layer_and_streaming(tmp_path):
     enc = conv_model(tmp_path / "enc.onnx")
-    tmp = _qdq_conv_lstm(tmp_path)
+    temporal = _qdq_conv_lstm(tmp_path)
     run = CliRunner().invoke
     r = run(cli, ["budget", str(enc), "--json", "--device", "ethos-u55-256", "--fps", "10"])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
-    for key in ("total_macs", "int8_macs", "int8_coverage", "params", "weight_bytes",
-                "peak_activation_bytes", "required_tops", "device", "fps", "within_budget"):
-        assert key in d, key
+    assert not {"total_macs", "int8_macs", "int8_coverage", "params", "weight_bytes",
+                "peak_activation_bytes", "required_tops", "device", "fps",
+                "within_budget"} - set(d)
     assert d["device"] == "ethos-u55-256" and d["fps"] == 10 and d["within_budget"] is True
     assert d["total_macs"] == count_model(enc).total_macs
     r = run(cli, ["budget", str(enc), "--per-layer"])
@@ -503,11 +516,11 @@ def test_cli_json_keys_exit_codes_per_layer_and_streaming(tmp_path):
     assert r.exit_code == 2 and "unknown device" in r.output
     r = run(cli, ["budget", str(enc), "--fps", "0"])
     assert r.exit_code == 2 and "--fps" in r.output
-    r = run(cli, ["budget", str(enc), "--streaming", str(enc), str(tmp), "--json"])
+    r = run(cli, ["budget", str(enc), "--streaming", str(enc), str(temporal), "--json"])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     s = d["streaming"]
-    assert s["total_macs"] == count_model(enc).total_macs + count_model(tmp).total_macs
+    assert s["total_macs"] == count_model(enc).total_macs + count_model(temporal).total_macs
     assert s["encoder"]["total_macs"] == d["total_macs"]
     assert d["decided_by"] == "streaming"
 

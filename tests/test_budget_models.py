@@ -378,8 +378,8 @@ def test_cnn_lstm_ort_optimized_graphs(cnn_lstm, tmp_path):
     qdq = count_model(_ort_optimized(files["qdq"], tmp_path / "qdq_opt.onnx"))
     dyn = count_model(_ort_optimized(files["dynamic"], tmp_path / "dyn_opt.onnx"))
     assert "com.microsoft.DynamicQuantizeMatMul" in {n.op_type for n in dyn.nodes}
-    for c in (qdq, dyn):
-        assert c.total_macs == CNN_LSTM_CONV + CNN_LSTM_LSTM + CNN_LSTM_FC
+    total = CNN_LSTM_CONV + CNN_LSTM_LSTM + CNN_LSTM_FC
+    assert qdq.total_macs == total and dyn.total_macs == total
     assert qdq.macs_by_precision["fp32"] == CNN_LSTM_LSTM
     assert dyn.int8_coverage == 1.0
 
