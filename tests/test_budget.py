@@ -96,7 +96,8 @@ def test_einsum(tmp_path, equation, shapes, macs):
 
 # --- unknown ops: an error that names them, or a loud unknown row -------------------------------
 
-def _custom_op_model(path):
+def custom_op_model(path):
+    """Relu, then acme.ops.Frobnicate (named 'frob'): an op no handler knows."""
     x = helper.make_tensor_value_info("x", F, [1, 4])
     y = helper.make_tensor_value_info("y", F, None)
     nodes = [helper.make_node("Relu", ["x"], ["r"]),
@@ -105,7 +106,7 @@ def _custom_op_model(path):
 
 
 def test_unknown_op_is_an_error_naming_it(tmp_path):
-    path = _custom_op_model(tmp_path / "m.onnx")
+    path = custom_op_model(tmp_path / "m.onnx")
     with pytest.raises(EdgetrajError, match=r"'frob'.*acme\.ops\.Frobnicate.*--allow-unknown"):
         count_model(path)
     with pytest.warns(UserWarning, match="UNKNOWN OP, NOT COUNTED.*Frobnicate"):

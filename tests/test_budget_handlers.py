@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import pytest
 from onnx import TensorProto, helper
+from test_budget import conv_model, custom_op_model  # the graphs test_budget.py builds
 
 from edgetraj.budget import HANDLERS, Cost, Ctx, budget, count_model, register_handler
 from edgetraj.budget import handlers as builtin
 from edgetraj.budget.graph import Graph
 from edgetraj.errors import EdgetrajError
-from edgetraj.testing import random_weight, save_graph
 
 F, U8, I8, I32 = TensorProto.FLOAT, TensorProto.UINT8, TensorProto.INT8, TensorProto.INT32
 SCALAR = (F, [])  # a quantization scale or zero point: never counted
@@ -195,20 +195,12 @@ def test_no_handler_is_left_untested():
 
 # --- the handler API -----------------------------------------------------------------------
 
-def _frobnicate_model(path):
-    x = helper.make_tensor_value_info("x", F, [1, 4])
-    y = helper.make_tensor_value_info("y", F, None)
-    nodes = [helper.make_node("Relu", ["x"], ["r"]),
-             helper.make_node("Frobnicate", ["r"], ["y"], name="frob", domain="acme.ops")]
-    return save_graph(path, nodes, [x], [y], domains=["acme.ops"])
-
-
 def _frobnicate(ctx: Ctx) -> Cost:
     return Cost(macs=3 * ctx.in_numel(0), kind="matmul", canonical="Frobnicate")
 
 
 def test_a_callers_handler_counts_a_custom_op(tmp_path):
-    path = _frobnicate_model(tmp_path / "m.onnx")
+    path = custom_op_model(tmp_path / "m.onnx")
     c = count_model(path, handlers={"acme.ops.Frobnicate": _frobnicate})
     assert c.unknown_ops == [] and c.total_macs == 12 and c.elementwise_ops == 4  # + Relu
     row = next(n for n in c.nodes if n.name == "frob")
@@ -222,17 +214,9 @@ def test_a_callers_handler_counts_a_custom_op(tmp_path):
     assert "acme.ops.Frobnicate" not in HANDLERS
 
 
-def _conv_model(path):
-    x = helper.make_tensor_value_info("x", F, [1, 3, 8, 8])
-    y = helper.make_tensor_value_info("y", F, None)
-    nodes = [helper.make_node("Conv", ["x", "w", "b"], ["y"], pads=[1] * 4)]
-    return save_graph(path, nodes, [x], [y], [random_weight("w", 4, 3, 3, 3),
-                                               random_weight("b", 4)])
-
-
 def test_a_callers_handler_overrides_a_built_in(tmp_path):
     """A device that fuses the bias add into the conv: the built-in wrapped, bias dropped."""
-    path = _conv_model(tmp_path / "m.onnx")
+    path = conv_model(tmp_path / "m.onnx", hw=8, cin=3, cout=4)  # Conv + bias, Relu
 
     def conv_fused_bias(ctx):
         cost = builtin.conv(ctx)
@@ -241,9 +225,9 @@ def test_a_callers_handler_overrides_a_built_in(tmp_path):
 
     default = count_model(path)
     fused = count_model(path, handlers={"Conv": conv_fused_bias})
-    assert default.elementwise_ops == 4 * 8 * 8 and fused.elementwise_ops == 0
+    assert default.elementwise_ops == 2 * 4 * 8 * 8 and fused.elementwise_ops == 4 * 8 * 8
     assert fused.total_macs == default.total_macs == 4 * 64 * 27
-    assert budget(path, handlers={"Conv": conv_fused_bias})["elementwise_ops"] == 0
+    assert budget(path, handlers={"Conv": conv_fused_bias})["elementwise_ops"] == 4 * 8 * 8
     assert count_model(path).elementwise_ops == default.elementwise_ops  # HANDLERS untouched
 
 
@@ -256,7 +240,7 @@ def restore_handlers():
 
 
 def test_register_handler_applies_to_every_later_count(tmp_path, restore_handlers):
-    path = _frobnicate_model(tmp_path / "m.onnx")
+    path = custom_op_model(tmp_path / "m.onnx")
     assert register_handler("acme.ops.Frobnicate", _frobnicate) is _frobnicate
     assert count_model(path).total_macs == 12
     register_handler("Relu", lambda ctx: Cost(elementwise=2 * ctx.out_numel(), canonical="Relu"))
@@ -266,11 +250,12 @@ def test_register_handler_applies_to_every_later_count(tmp_path, restore_handler
 @pytest.mark.parametrize("handlers, message", [
     ({"Conv": 3}, r"handlers\['Conv'\]: not a function"),
     ({"": _frobnicate}, "not an op type name"),
-    ({"Conv": lambda ctx: {"macs": 1}}, "handler for Conv returned dict, not a Cost"),
+    ({"Conv": lambda ctx: {"macs": 1}}, r"m\.onnx: node 'conv': the handler for Conv returned "
+                                        "dict, not a Cost"),
 ])
 def test_a_bad_handler_is_one_clear_error(tmp_path, handlers, message):
     with pytest.raises(EdgetrajError, match=message):
-        count_model(_conv_model(tmp_path / "m.onnx"), handlers=handlers)
+        count_model(conv_model(tmp_path / "m.onnx"), handlers=handlers)
 
 
 def test_register_handler_refuses_a_non_function(restore_handlers):

@@ -148,14 +148,14 @@ def _unknown_row(model: str, label: str, op: str, node: onnx.NodeProto,
                      unknown=True)
 
 
-def _count_node(ctx: Ctx, handler: Handler, label: str, op: str) -> NodeCount:
+def _count_node(ctx: Ctx, handler: Handler, model: str, label: str, op: str) -> NodeCount:
     try:
         cost = handler(ctx)
     except ShapeUnknown as e:
         e.args = (e.args[0], label, op)
         raise
     if not isinstance(cost, Cost):
-        raise EdgetrajError(f"node {label!r}: the handler for {op} returned "
+        raise EdgetrajError(f"{model}: node {label!r}: the handler for {op} returned "
                             f"{type(cost).__name__}, not a Cost")
     node = ctx.node
     params, pbytes = _params(ctx, cost)
@@ -188,7 +188,7 @@ def count_graph(model: onnx.ModelProto, shapes: dict, name: str = "model", batch
             rows.append(NodeCount(name=label, op_type=op, precision="const",
                                   canonical=CANONICAL.get(node.op_type, node.op_type)))
         else:
-            rows.append(_count_node(Ctx(node, g), handler, label, op))
+            rows.append(_count_node(Ctx(node, g), handler, name, label, op))
     wbytes, wby = weight_bytes(model)
     peak, at, unknown_sizes = peak_activation(g)
     opset = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), 0)
