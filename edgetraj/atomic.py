@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -49,16 +50,39 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 
 
 def write_json(path: str | os.PathLike, obj) -> None:
-    write_text(path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+    write_text(path, to_json(obj) + "\n")
 
 
-def _json_default(o):
-    # numpy scalars and arrays end up in metrics; JSON must not choke on them.
-    if hasattr(o, "tolist"):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
+def to_json(obj, indent: int | None = 2) -> str:
+    """`obj` as strict JSON (RFC 8259), the one serializer of the files and of `--json`.
+
+    Python's json writes NaN and Infinity, which are not JSON: jq, JavaScript and most other
+    parsers reject the whole document. A non-finite float becomes null (a metric that could
+    not be computed), numpy scalars and arrays their Python values, paths their strings.
+    """
+    return json.dumps(_plain(obj), indent=indent, allow_nan=False)
+
+
+def _plain(o):
+    """`o` with every value a type json writes as strict JSON (see to_json)."""
+    if isinstance(o, float):  # also numpy.float64, a float subclass
+        return float(o) if math.isfinite(o) else None
+    if o is None or isinstance(o, (str, int, bool)):
+        return o
+    if isinstance(o, dict):
+        return {_plain_key(k): _plain(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_plain(v) for v in o]
+    if hasattr(o, "tolist"):  # numpy scalars and arrays; their values may be NaN too
+        return _plain(o.tolist())
+    if isinstance(o, os.PathLike):
+        return os.fspath(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _plain_key(k):
+    # json accepts str, int, float, bool and None keys; a numpy integer key becomes an int
+    return k.item() if hasattr(k, "item") else k
 
 
 @contextlib.contextmanager

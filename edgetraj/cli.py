@@ -7,8 +7,6 @@ fast and the runtime commands never import torch. A user mistake raises Edgetraj
 
 from __future__ import annotations
 
-import json
-
 import click
 
 from edgetraj import __version__
@@ -33,9 +31,9 @@ def cli():
 
 
 def _echo_json(obj) -> None:
-    from edgetraj.atomic import _json_default
+    from edgetraj.atomic import to_json
 
-    click.echo(json.dumps(obj, indent=2, default=_json_default))
+    click.echo(to_json(obj))
 
 
 @cli.command()
@@ -143,7 +141,7 @@ def budget_cmd(model, device, fps, batch, dims, as_json, per_layer, streaming, a
     if unknown:
         click.echo(f"edgetraj: WARNING: operators without a counting handler were NOT counted: "
                    f"{', '.join(unknown)}; the figures are lower bounds", err=True)
-    click.echo(json.dumps(r, indent=2) if as_json else format_report(r))
+    _echo_json(r) if as_json else click.echo(format_report(r))
     if not r["within_budget_overall"]:
         part = r["streaming"] if r["decided_by"] == "streaming" else r
         raise EdgetrajError(f"{model}: over budget on {r['device']} at {fps:g} fps "
@@ -183,7 +181,7 @@ def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
                    calibration=calibration, per_channel=per_channel,
                    max_ade_increase=max_ade_increase, streaming=streaming, lstm=lstm, fc=fc,
                    gemm_convs=gemm_convs, log=lambda m: click.echo(m, err=True))
-    click.echo(json.dumps(r, indent=2) if as_json else format_report(r))
+    _echo_json(r) if as_json else click.echo(format_report(r))
     if r["status"] != "ok":
         raise EdgetrajError(f"{out}/export.json: {r['failure']} (files kept, marked failed)",
                             exit_code=1)
@@ -305,7 +303,7 @@ def evaluate(run, data, split, plot, as_json):
     from edgetraj.train.run_eval import evaluate_run
 
     r = evaluate_run(run, list(data), split, plot=plot)
-    click.echo(json.dumps(r, indent=2) if as_json else format_evaluation(r))
+    _echo_json(r) if as_json else click.echo(format_evaluation(r))
 
 
 @cli.command()
