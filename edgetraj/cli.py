@@ -1,8 +1,13 @@
 """The `edgetraj` command line: one thin click command per verb over a library function.
 
+One grammar for all verbs: every input a verb reads is a named option (`--data REC`,
+`--run RUN`, `--model MODEL.onnx`, `--streaming ENCODER TEMPORAL` for an encoder/temporal
+pair); no positional arguments. Every verb takes `--json`: the result as strict JSON on
+stdout (edgetraj.atomic.to_json, the serializer of the files too), messages on stderr.
+
 Heavy imports (torch, onnxruntime, cv2) happen inside the commands so `edgetraj --help` is
 fast and the runtime commands never import torch. A user mistake raises EdgetrajError, which
-`main` prints as one line with exit code 2.
+the group prints as one line with its exit code (EXIT_CODES below).
 """
 
 from __future__ import annotations
@@ -12,9 +17,33 @@ import click
 from edgetraj import __version__
 from edgetraj.errors import EdgetrajError
 
+# Exit 1 is what Python gives an uncaught exception, so it only ever means a bug; click's own
+# usage errors exit 2 like EdgetrajError; a verdict that failed gets a code of its own so a
+# script can tell "the model does not fit" from "I called it wrong".
+EXIT_USER_ERROR = 2
+EXIT_VERDICT_FAILED = 3
+EXIT_CODES = """\b
+Exit codes:
+  0  success
+  1  crash: a bug in edgetraj (the traceback says where)
+  2  user error: a bad option, value or input file (one line on stderr)
+  3  the verdict failed: over budget (budget), INT8 accuracy gate failed
+     (export); the report is still printed and the files are kept
+"""
+
+
+class _Command(click.Command):
+    """A verb: every one documents the exit codes in its --help."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("epilog", EXIT_CODES)
+        super().__init__(*args, **kwargs)
+
 
 class _Group(click.Group):
     """Turns a user mistake (EdgetrajError) into one line on stderr and its exit code."""
+
+    command_class = _Command
 
     def invoke(self, ctx):
         try:
@@ -24,59 +53,94 @@ class _Group(click.Group):
             ctx.exit(e.exit_code)
 
 
-@click.group(cls=_Group)
+@click.group(cls=_Group, epilog=EXIT_CODES)
 @click.version_option(__version__, prog_name="edgetraj")
 def cli():
     """Short-term ego-trajectory prediction, from BEV frames to a <1 TOPS device."""
 
 
-def _echo_json(obj) -> None:
+def _print_result(result, as_json: bool, format_text) -> None:
+    """The verb's result on stdout: strict JSON with --json, else `format_text(result)`."""
     from edgetraj.atomic import to_json
 
-    click.echo(to_json(obj))
+    click.echo(to_json(result) if as_json else format_text(result))
+
+
+def _note(message: str) -> None:
+    """A line for the person (where files went, what is missing): stderr, so that stdout
+    holds only the result and `--json` output stays parseable."""
+    click.echo(message, err=True)
+
+
+# --- options several verbs share: one definition each, so they read alike everywhere -----
+
+_json_option = click.option(
+    "--json", "as_json", is_flag=True,
+    help="Print the result as strict JSON on stdout (NaN and infinity as null); messages "
+         "stay on stderr.")
+_quiet_option = click.option("--quiet", is_flag=True, help="No progress bar.")
+_overwrite_option = click.option("--overwrite", is_flag=True,
+                                 help="Replace a non-empty --out folder.")
+_run_option = click.option("--run", "run", required=True, type=click.Path(), metavar="RUN",
+                           help="Run folder written by `edgetraj train`.")
+_recordings_option = click.option(
+    "--data", "data", multiple=True, required=True, type=click.Path(), metavar="REC",
+    help="Recording folder or annotation table; repeat for several.")
+_set_option = click.option("--set", "overrides", multiple=True, metavar="SECTION.FIELD=VALUE",
+                           help="Override one config field, e.g. --set model.lstm_layers=3 "
+                                "(repeatable).")
+
+
+def _int8_option(help: str):
+    """`--int8/--no-int8`, on by default as in the library (export_run, run_ablation)."""
+    return click.option("--int8/--no-int8", default=True, show_default=True, help=help)
+
+
+def _streaming_option(help: str, multiple: bool = False):
+    """`--streaming ENCODER TEMPORAL`: always an (encoder, temporal) model pair."""
+    return click.option("--streaming", "streaming", nargs=2, multiple=multiple,
+                        type=click.Path(), default=() if multiple else None,
+                        metavar="ENCODER TEMPORAL", help=help)
 
 
 @cli.command()
-@click.argument("recording", type=click.Path())
-@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
-def inspect(recording, as_json):
+@click.option("--data", "data", required=True, type=click.Path(), metavar="REC",
+              help="Recording folder or annotation table to inspect.")
+@_json_option
+def inspect(data, as_json):
     """Summarise a recording and list every problem found, with its row."""
     from edgetraj.data.inspect_recording import format_report, inspect_recording
 
-    report = inspect_recording(recording)
-    if as_json:
-        _echo_json(report)
-    else:
-        click.echo(format_report(report))
+    report = inspect_recording(data)
+    _print_result(report, as_json, format_report)
     if not report["usable"]:
         raise EdgetrajError(f"{report['table']}: not usable: {report['fatal'][0]}")
 
 
-# --- commands of later stages are added below this line, one block each ------------------
-
-
 @cli.command()
-@click.argument("models", nargs=-1, type=click.Path())
+@click.option("--model", "models", multiple=True, type=click.Path(), metavar="MODEL.onnx",
+              help="Window or step ONNX model to time (repeatable).")
+@_streaming_option("One new frame through this encoder + temporal head pair (repeatable).",
+                   multiple=True)
+@click.option("--torch", "torch_run", type=click.Path(), default=None, metavar="RUN",
+              help="Also time this run folder's PyTorch eager FP32 model.")
+@click.option("--openvino", "openvino", multiple=True, type=click.Path(), metavar="MODEL.onnx",
+              help="Also time this ONNX file with OpenVINO (extra 'bench'; skipped if absent; "
+                   "repeatable).")
+@click.option("--data", type=click.Path(), default=None, metavar="REC",
+              help="Feed real frames of this recording instead of fixed-seed tensors.")
 @click.option("--threads", type=int, default=2, show_default=True,
               help="Cores to pin to (the first N allowed) and intra-op threads.")
 @click.option("--warmup", type=int, default=50, show_default=True, help="Untimed rounds.")
 @click.option("--runs", type=int, default=500, show_default=True, help="Timed rounds.")
-@click.option("--batch", type=int, default=1, show_default=True)
-@click.option("--streaming", "streaming", nargs=2, multiple=True, type=click.Path(),
-              metavar="ENCODER TEMPORAL", help="One new frame through encoder + temporal head "
-              "(repeatable).")
-@click.option("--torch", "torch_run", type=click.Path(), default=None, metavar="RUN",
-              help="Also time the run's PyTorch eager FP32 model.")
-@click.option("--openvino", "openvino", multiple=True, type=click.Path(), metavar="MODEL",
-              help="Also time this ONNX file with OpenVINO (extra 'bench'; skipped if absent).")
-@click.option("--data", type=click.Path(), default=None, metavar="REC",
-              help="Feed real frames of this recording instead of fixed-seed tensors.")
+@click.option("--batch", type=int, default=1, show_default=True,
+              help="Windows (or frames) per inference call.")
 @click.option("--spinning", type=click.Choice(["auto", "on", "off"]), default="auto",
               show_default=True, help="ORT thread spinning (auto: see docs/bench.md).")
-@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
+@_json_option
 @click.option("--markdown", is_flag=True, help="Print a markdown table.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
-def bench(models, threads, warmup, runs, batch, streaming, torch_run, openvino, data, spinning,
+@_quiet_option
+def bench(models, streaming, torch_run, openvino, data, threads, warmup, runs, batch, spinning,
           as_json, markdown, quiet):
     """Latency of ONNX models on pinned cores, interleaved run by run, side by side."""
     from edgetraj.bench.harness import format_markdown, format_table, run_bench
@@ -84,6 +148,9 @@ def bench(models, threads, warmup, runs, batch, streaming, torch_run, openvino, 
     if as_json and markdown:
         raise EdgetrajError("--json and --markdown: choose one")
     n = len(models) + len(streaming) + len(openvino) + (torch_run is not None)
+    if n == 0:
+        raise EdgetrajError("bench: nothing to time: give --model MODEL.onnx, --streaming "
+                            "ENCODER TEMPORAL, --openvino MODEL.onnx or --torch RUN")
     extra = []
     if torch_run is not None:
         from edgetraj.train.torch_bench import torch_runner_for
@@ -91,38 +158,37 @@ def bench(models, threads, warmup, runs, batch, streaming, torch_run, openvino, 
         extra.append(torch_runner_for(torch_run))
     r = run_bench(list(models), threads=threads, warmup=warmup, runs=runs, batch=batch,
                   streaming=[tuple(p) for p in streaming], extra=extra, data=data,
-                  progress=not quiet and (warmup + runs) * max(n, 1) >= 2000,
+                  progress=not quiet and (warmup + runs) * n >= 2000,
                   openvino=list(openvino), spinning={"auto": None, "on": True,
                                                      "off": False}[spinning])
-    if as_json:
-        _echo_json(r)
-    else:
-        click.echo(format_markdown(r) if markdown else format_table(r))
+    _print_result(r, as_json, format_markdown if markdown else format_table)
 
 
 @cli.command("budget")
-@click.argument("model", type=click.Path())
+@click.option("--model", "model", required=True, type=click.Path(), metavar="MODEL.onnx",
+              help="ONNX model to count (window or step model).")
+@_streaming_option("Also cost one frame of this encoder + temporal head pair; its verdict "
+                   "then decides.")
 @click.option("--device", default="generic-npu-1tops", show_default=True,
               help="Shipped device name (ethos-u55-256, ethos-u65-512, k210-kpu, rpi4-cpu, "
                    "generic-npu-1tops) or a device .toml file.")
-@click.option("--fps", type=float, default=10.0, show_default=True, help="Frame rate to meet.")
+@click.option("--fps", type=float, default=10.0, show_default=True,
+              help="Target frame rate the device must sustain.")
 @click.option("--batch", type=int, default=1, show_default=True,
               help="Size given to the model's symbolic batch dimension.")
 @click.option("--dim", "dims", multiple=True, metavar="NAME=N",
               help="Size of another symbolic input dimension (repeatable).")
-@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @click.option("--per-layer", is_flag=True, help="Add a table with one row per node.")
-@click.option("--streaming", nargs=2, type=click.Path(), default=None,
-              metavar="ENCODER TEMPORAL", help="Also cost one frame of the streaming pair.")
 @click.option("--allow-unknown", is_flag=True,
               help="Count ops without a handler as unknown (with a warning) instead of failing.")
 @click.option("--max-bytes", type=int, default=2 * 1024**3, show_default=True,
               help="Refuse model files larger than this.")
-def budget_cmd(model, device, fps, batch, dims, as_json, per_layer, streaming, allow_unknown,
-               max_bytes):
+@_json_option
+def budget_cmd(model, streaming, device, fps, batch, dims, per_layer, allow_unknown, max_bytes,
+               as_json):
     """Count MACs/ops of an ONNX model and judge it against a device at a frame rate.
 
-    Exit 0 within budget, 1 over budget (the message says which limit), 2 bad input."""
+    Over budget is exit code 3; the message says which limit."""
     import warnings
 
     from edgetraj.budget import budget, format_report
@@ -141,29 +207,34 @@ def budget_cmd(model, device, fps, batch, dims, as_json, per_layer, streaming, a
     if unknown:
         click.echo(f"edgetraj: WARNING: operators without a counting handler were NOT counted: "
                    f"{', '.join(unknown)}; the figures are lower bounds", err=True)
-    _echo_json(r) if as_json else click.echo(format_report(r))
+    _print_result(r, as_json, format_report)
     if not r["within_budget_overall"]:
         part = r["streaming"] if r["decided_by"] == "streaming" else r
         raise EdgetrajError(f"{model}: over budget on {r['device']} at {fps:g} fps "
-                            f"({r['decided_by']}): {'; '.join(part['over_budget'])}", exit_code=1)
+                            f"({r['decided_by']}): {'; '.join(part['over_budget'])}",
+                            exit_code=EXIT_VERDICT_FAILED)
 
 
 @cli.command()
-@click.option("--run", "run", required=True, type=click.Path(), help="Run folder from train.")
-@click.option("--out", default="export", show_default=True, type=click.Path())
-@click.option("--int8/--no-int8", default=False, show_default=True,
-              help="Also write INT8 models (static QDQ) and run the accuracy gate.")
-@click.option("--calib-data", type=click.Path(), default=None,
+@_run_option
+@click.option("--out", default="export", show_default=True, type=click.Path(),
+              help="Folder to write the ONNX models and export.json to.")
+@_int8_option("Also write INT8 models (static QDQ) and judge them with the accuracy gate; "
+              "--no-int8: FP32 only.")
+@click.option("--calib-data", type=click.Path(), default=None, metavar="REC",
               help="Recording for calibration and the gate (default: the run's recordings).")
 @click.option("--calib-samples", type=int, default=128, show_default=True,
               help="Training-split windows to calibrate on.")
 @click.option("--calibration", type=click.Choice(["minmax", "entropy", "percentile"]),
-              default="minmax", show_default=True)
-@click.option("--per-channel/--per-tensor", default=True, show_default=True)
+              default="minmax", show_default=True,
+              help="INT8 models: how activation ranges are taken from the calibration data.")
+@click.option("--per-channel/--per-tensor", default=True, show_default=True,
+              help="INT8 models: one weight scale per output channel, or one per tensor.")
 @click.option("--max-ade-increase", type=float, default=0.02, show_default=True,
-              help="Relative INT8-vs-FP32 test ADE increase allowed (0.02 = 2 %); else exit 1.")
-@click.option("--streaming/--no-streaming", default=True, show_default=True,
-              help="Also write encoder.* and temporal.* for frame-by-frame inference.")
+              help="Relative INT8-vs-FP32 test ADE increase allowed (0.02 = 2 %); else exit 3.")
+@click.option("--streaming-models/--no-streaming-models", "streaming_models", default=True,
+              show_default=True,
+              help="Also write encoder.*, temporal.* and step.* for frame-by-frame inference.")
 @click.option("--lstm", type=click.Choice(["dynamic", "fp32"]), default="dynamic",
               show_default=True, help="INT8 models: DynamicQuantizeLSTM or keep the LSTM FP32.")
 @click.option("--fc", type=click.Choice(["dynamic", "static"]), default="dynamic",
@@ -171,42 +242,49 @@ def budget_cmd(model, device, fps, batch, dims, as_json, per_layer, streaming, a
 @click.option("--gemm-convs/--no-gemm-convs", default=False, show_default=True,
               help="INT8 models: AMX-INT8 conv path (faster under load or on 1 thread; "
                    "slower on a quiet machine at 2 threads, docs/export.md).")
-@click.option("--json", "as_json", is_flag=True)
+@_json_option
 def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
-           max_ade_increase, streaming, lstm, fc, gemm_convs, as_json):
-    """ONNX export (FP32, optional INT8) with parity checks and the INT8 accuracy gate."""
+           max_ade_increase, streaming_models, lstm, fc, gemm_convs, as_json):
+    """ONNX export (FP32 and INT8) with parity checks and the INT8 accuracy gate.
+
+    A failed gate is exit code 3; the files are kept and export.json says "failed"."""
     from edgetraj.export.pipeline import export_run, format_report
 
     r = export_run(run, out, int8=int8, calib_data=calib_data, calib_samples=calib_samples,
                    calibration=calibration, per_channel=per_channel,
-                   max_ade_increase=max_ade_increase, streaming=streaming, lstm=lstm, fc=fc,
-                   gemm_convs=gemm_convs, log=lambda m: click.echo(m, err=True))
-    _echo_json(r) if as_json else click.echo(format_report(r))
+                   max_ade_increase=max_ade_increase, streaming=streaming_models, lstm=lstm,
+                   fc=fc, gemm_convs=gemm_convs, log=_note)
+    _print_result(r, as_json, format_report)
     if r["status"] != "ok":
         raise EdgetrajError(f"{out}/export.json: {r['failure']} (files kept, marked failed)",
-                            exit_code=1)
+                            exit_code=EXIT_VERDICT_FAILED)
 
 
 @cli.command()
-@click.option("--model", type=click.Path(), help="Exported window model, e.g. export/model.int8.onnx.")
-@click.option("--streaming", nargs=2, type=click.Path(), metavar="ENCODER TEMPORAL",
-              help="Use the streaming pair instead of --model (one encoder run per frame).")
-@click.option("--data", required=True, type=click.Path(), help="Recording folder or table.")
+@click.option("--model", type=click.Path(), metavar="MODEL.onnx",
+              help="Exported window or step model, e.g. export/model.int8.onnx.")
+@_streaming_option("Use this encoder + temporal head pair instead of --model (one encoder "
+                   "run per frame).")
+@click.option("--data", required=True, type=click.Path(), metavar="REC",
+              help="Recording folder or annotation table to predict on.")
 @click.option("--out", default="predictions", show_default=True, type=click.Path(),
               help="Output folder (predictions.json/.csv, frames/*.png, predictions.mp4).")
 @click.option("--video", is_flag=True, help="Also write predictions.mp4 (truth blue, predicted red).")
+@click.option("--video-fps", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Frame rate of predictions.mp4 (default: the recording's real time).")
 @click.option("--every", type=int, default=10, show_default=True,
               help="Write a PNG of every N-th predicted frame (0: none).")
-@click.option("--fps", type=float, default=None, help="Video frame rate (default: real time).")
-@click.option("--threads", type=int, default=2, show_default=True)
-@click.option("--overwrite", is_flag=True, help="Replace a non-empty --out folder.")
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
-def predict(model, streaming, data, out, video, every, fps, threads, overwrite, as_json):
+@click.option("--threads", type=int, default=2, show_default=True,
+              help="ONNX Runtime intra-op threads.")
+@_overwrite_option
+@_json_option
+def predict(model, streaming, data, out, video, video_fps, every, threads, overwrite, as_json):
     """Predict the ego's future path on every frame of a recording (torch-free runtime)."""
     from edgetraj.runtime.predict import format_result, predict_recording
 
     if bool(model) == bool(streaming):
-        raise EdgetrajError("predict: give either --model MODEL.onnx or --streaming ENCODER TEMPORAL")
+        raise EdgetrajError("predict: give either --model MODEL.onnx or --streaming ENCODER "
+                            "TEMPORAL")
     import sys
 
     def progress(done, total):  # a one-line counter, only where a person watches
@@ -214,30 +292,31 @@ def predict(model, streaming, data, out, video, every, fps, threads, overwrite, 
             sys.stderr.write(f"\rpredict: {done}/{total} frames" + ("\n" if done == total else ""))
 
     r = predict_recording(model or tuple(streaming), data, out, video=video, every=every,
-                          threads=threads, fps=fps, overwrite=overwrite, progress=progress)
-    if as_json:
-        _echo_json(r)
-    else:
-        click.echo(format_result(r))
+                          threads=threads, fps=video_fps, overwrite=overwrite,
+                          progress=progress)
+    _print_result(r, as_json, format_result)
 
 
 @cli.command()
+@click.option("--out", required=True, type=click.Path(), help="Recording folder to write.")
 @click.option("--level", type=click.Choice(["1", "2"]), default="1", show_default=True,
               help="1: 1000 frames, light traffic; 2: 5000 frames, dense traffic.")
-@click.option("--out", required=True, type=click.Path(), help="Recording folder to write.")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seed of the traffic, the route and the sensor noise.")
 @click.option("--frames", type=int, default=None, help="Frames to record (default: the level's).")
 @click.option("--frame-interval", type=float, default=0.5, show_default=True,
               help="Seconds between recorded frames (a multiple of SUMO's 0.1 s step).")
 @click.option("--network", default="ring", show_default=True, help="Shipped road network.")
-@click.option("--osm", type=click.Path(), help="Drive on an OpenStreetMap extract instead.")
+@click.option("--osm", type=click.Path(), metavar="FILE",
+              help="Drive on this OpenStreetMap extract instead of --network.")
 @click.option("--sensor-noise", is_flag=True, help="Add seeded Gaussian IMU/gyro noise.")
 @click.option("--camera-ahead", type=float, default=0.0, show_default=True,
               help="Metres the BEV camera sits ahead of the ego (0: the paper's camera).")
-@click.option("--overwrite", is_flag=True, help="Replace a non-empty --out folder.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
-def simulate(level, out, seed, frames, frame_interval, network, osm, sensor_noise, camera_ahead,
-             overwrite, quiet):
+@_overwrite_option
+@_quiet_option
+@_json_option
+def simulate(out, level, seed, frames, frame_interval, network, osm, sensor_noise, camera_ahead,
+             overwrite, quiet, as_json):
     """Simulate a Level 1/2 recording with SUMO and the BEV camera renderer."""
     import sys
 
@@ -252,83 +331,89 @@ def simulate(level, out, seed, frames, frame_interval, network, osm, sensor_nois
                            frame_interval=frame_interval, network=network, osm=osm,
                            overwrite=overwrite, sensor_noise=sensor_noise,
                            camera_ahead_m=camera_ahead, on_frame=on_frame)
-    tags = ", ".join(f"{k} {v}" for k, v in r["tags"].items())
-    click.echo(f"recording {out}: {r['frames']} frames in {r['timings']['total_s']:.1f} s "
-               f"(teleports {r['traffic']['teleports']}, passes {r['traffic']['passes']}); "
-               f"tags: {tags}")
 
+    def summary_line(r):
+        tags = ", ".join(f"{k} {v}" for k, v in r["tags"].items())
+        return (f"recording {out}: {r['frames']} frames in {r['timings']['total_s']:.1f} s "
+                f"(teleports {r['traffic']['teleports']}, passes {r['traffic']['passes']}); "
+                f"tags: {tags}")
 
-def _config_options(f):
-    f = click.option("--set", "overrides", multiple=True, metavar="SECTION.FIELD=VALUE",
-                     help="Override one config field, e.g. --set model.lstm_layers=3.")(f)
-    f = click.option("--config", "config_path", type=click.Path(),
-                     help="TOML config file ([data], [model], [train] tables).")(f)
-    return f
+    _print_result(r, as_json, summary_line)
 
 
 @cli.command()
-@click.option("--data", "data", multiple=True, required=True, type=click.Path(),
-              help="Recording folder or annotation table; repeat for several.")
-@click.option("--out", required=True, type=click.Path(), help="Run folder to write.")
-@click.option("--mine", "mine", multiple=True, type=click.Path(),
+@_recordings_option
+@click.option("--out", required=True, type=click.Path(), metavar="RUN",
+              help="Run folder to write.")
+@click.option("--mine", "mine", multiple=True, type=click.Path(), metavar="REC",
               help="More recordings of which only the zebra-approach windows (a pedestrian "
                    "on a crossing ahead, or a stop) are trained on; repeat for several.")
-@_config_options
+@click.option("--config", "config_path", type=click.Path(), metavar="FILE.toml",
+              help="TOML config file ([data], [model], [train] tables).")
+@_set_option
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last epoch.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
-def train(data, out, mine, config_path, overrides, resume, quiet):
+@_quiet_option
+@_json_option
+def train(data, out, mine, config_path, overrides, resume, quiet, as_json):
     """Train the CNN-LSTM on the recordings' train split."""
     from edgetraj.config import load_config
     from edgetraj.train.loop import train as train_run
 
     cfg = load_config(config_path, list(overrides))
-    run = train_run(list(data), out, cfg, resume=resume, progress=not quiet,
-                    log=lambda m: click.echo(m, err=True), mine=list(mine))
-    sel = run["selected_on"]
-    click.echo(f"run {out}: best epoch {run['best_epoch']} ({sel.replace('_', ' ')} "
-               f"{run['best_' + sel]:.4f}), "
-               f"{run['parameters']:,} parameters, windows {run['windows']}")
+    run = train_run(list(data), out, cfg, resume=resume, progress=not quiet, log=_note,
+                    mine=list(mine))
+
+    def summary_line(run):
+        sel = run["selected_on"]
+        return (f"run {out}: best epoch {run['best_epoch']} ({sel.replace('_', ' ')} "
+                f"{run['best_' + sel]:.4f}), "
+                f"{run['parameters']:,} parameters, windows {run['windows']}")
+
+    _print_result(run, as_json, summary_line)
 
 
 @cli.command()
-@click.option("--run", "run", required=True, type=click.Path(), help="Run folder from train.")
-@click.option("--data", "data", multiple=True, required=True, type=click.Path())
+@_run_option
+@_recordings_option
 @click.option("--split", type=click.Choice(["train", "val", "test"]), default="test",
-              show_default=True)
-@click.option("--plot", type=click.Path(), help="Write a PNG of truth vs predicted paths.")
-@click.option("--json", "as_json", is_flag=True)
+              show_default=True, help="Which split of the recordings to evaluate on.")
+@click.option("--plot", type=click.Path(), metavar="FILE.png",
+              help="Write a PNG of truth vs predicted paths.")
+@_json_option
 def evaluate(run, data, split, plot, as_json):
     """ARMSE, AMAPE, AED, ADE, FDE on a split, beside the kinematic baselines."""
     from edgetraj.eval.evaluate import format_evaluation
     from edgetraj.train.run_eval import evaluate_run
 
     r = evaluate_run(run, list(data), split, plot=plot)
-    _echo_json(r) if as_json else click.echo(format_evaluation(r))
+    _print_result(r, as_json, format_evaluation)
 
 
 @cli.command()
-@click.option("--data", "data", multiple=True, required=True, type=click.Path(),
+@click.option("--data", "data", multiple=True, required=True, type=click.Path(), metavar="REC",
               help="One recording per level (Level 1, Level 2, ...); repeat.")
+@click.option("--out", default="ablation", show_default=True, type=click.Path(),
+              help="Folder for ablation.md/.json/.png and the runs and exports.")
 @click.option("--lstm-layers", default="1,2,3,4", show_default=True,
               help="Comma-separated LSTM depths to compare.")
-@click.option("--seeds", default=3, show_default=True, type=click.IntRange(1, 20))
-@click.option("--out", default="ablation", show_default=True, type=click.Path())
-@_config_options
+@click.option("--seeds", default=3, show_default=True, type=click.IntRange(1, 20),
+              help="Training seeds per depth and level.")
+@_set_option
 @click.option("--quick", is_flag=True, help="CI-sized: depths 1,2, one seed, two epochs.")
-@click.option("--no-int8", is_flag=True, help="Skip the INT8 export and evaluation.")
-def ablate(data, lstm_layers, seeds, out, config_path, overrides, quick, no_int8):
+@_int8_option("Also export every variant to INT8 and evaluate it; --no-int8: FP32 only.")
+@_quiet_option
+@_json_option
+def ablate(data, out, lstm_layers, seeds, overrides, quick, int8, quiet, as_json):
     """The paper's Table 3: LSTM depth x level, several seeds, FP32 and INT8."""
     from pathlib import Path
 
-    from edgetraj.train.ablate import QUICK, run_ablation
+    from edgetraj.train.ablate import QUICK, format_markdown, run_ablation
 
     try:
         depths = tuple(int(d) for d in lstm_layers.split(",") if d.strip())
     except ValueError:
         raise EdgetrajError(f"--lstm-layers {lstm_layers!r}: expected e.g. 1,2,3,4") from None
     overrides = list(overrides)
-    if config_path:
-        raise EdgetrajError("--config is not supported by ablate yet; use --set")
     if quick:
         depths, seeds = QUICK["lstm_layers"], QUICK["seeds"]
         overrides = QUICK["overrides"] + overrides
@@ -336,19 +421,21 @@ def ablate(data, lstm_layers, seeds, out, config_path, overrides, quick, no_int8
     for d in data:
         name = Path(d).name if Path(d).is_dir() else Path(d).parent.name
         levels[name if name not in levels else f"{name}-{len(levels)}"] = [d]
-    r = run_ablation(levels, out, depths, seeds, overrides, int8=not no_int8)
-    from edgetraj.train.ablate import format_markdown
-
-    click.echo(format_markdown(r))
-    click.echo(f"wrote {Path(out) / 'ablation.md'}, ablation.json, ablation.png")
+    r = run_ablation(levels, out, depths, seeds, overrides, int8=int8, progress=not quiet,
+                     log=_note)
+    _print_result(r, as_json, format_markdown)
+    _note(f"wrote {Path(out) / 'ablation.md'}, ablation.json, ablation.png")
 
 
 @cli.command()
-@click.option("--run", "run", required=True, type=click.Path(), help="Run folder from train.")
-@click.option("--data", "data", multiple=True, required=True, type=click.Path())
-@click.option("--int8-model", type=click.Path(), help="Exported INT8 window model to compare.")
-@click.option("--out", default="report", show_default=True, type=click.Path())
-def report(run, data, int8_model, out):
+@_run_option
+@_recordings_option
+@click.option("--int8-model", type=click.Path(), metavar="MODEL.onnx",
+              help="Exported INT8 window model to compare with the run's FP32 model.")
+@click.option("--out", default="report", show_default=True, type=click.Path(),
+              help="Folder for safety.json/.md and the figures.")
+@_json_option
+def report(run, data, int8_model, out, as_json):
     """Safety metrics per scenario tag and the results figures for one run."""
     from pathlib import Path
 
@@ -356,13 +443,16 @@ def report(run, data, int8_model, out):
     from edgetraj.train.run_eval import make_report
 
     rep = make_report(run, list(data), out, int8_model)
-    click.echo(format_safety(rep))
+    _print_result(rep, as_json, format_safety)
     written = sorted(p.name for p in Path(out).iterdir() if not p.name.startswith("."))
-    click.echo(f"wrote {out}: {', '.join(written)}")
+    _note(f"wrote {out}: {', '.join(written)}")
     if rep["speed_profile"] is None:
-        click.echo("no speed profile: the test split has no window in which the ego stops",
-                   err=True)
+        _note("no speed profile: the test split has no window in which the ego stops")
 
 
 def main() -> None:
     cli(prog_name="edgetraj")
+
+
+if __name__ == "__main__":  # `python -m edgetraj.cli`, e.g. to run a worktree's code
+    main()

@@ -294,9 +294,9 @@ def test_bad_streaming_pairs(models, odd_models):
 
 def test_cli_bad_input_is_one_line_exit_2(models, odd_models):
     runner = CliRunner()
-    for args in (["bench", str(models["model.fp32"]), "--threads", "0"],
-                 ["bench", str(models["model.fp32"]), "--threads", "99"],
-                 ["bench", str(odd_models["float_input"])],
+    for args in (["bench", "--model", str(models["model.fp32"]), "--threads", "0"],
+                 ["bench", "--model", str(models["model.fp32"]), "--threads", "99"],
+                 ["bench", "--model", str(odd_models["float_input"])],
                  ["bench", "--streaming", str(models["encoder.fp32"]),
                   str(odd_models["temporal7"])]):
         res = runner.invoke(cli, args)
@@ -311,7 +311,8 @@ def test_cli_bad_input_is_one_line_exit_2(models, odd_models):
 
 def test_cli_json_and_markdown(models, tmp_path):
     runner = CliRunner()
-    args = ["bench", str(models["model.fp32"]), str(models["model.int8"]), "--warmup", "1",
+    args = ["bench", "--model", str(models["model.fp32"]), "--model", str(models["model.int8"]),
+            "--warmup", "1",
             "--runs", "4", "--streaming", str(models["encoder.int8"]),
             str(models["temporal.int8"])]
     res = runner.invoke(cli, args + ["--json"])
@@ -326,7 +327,8 @@ def test_cli_json_and_markdown(models, tmp_path):
 
 def test_bench_never_imports_torch(models):
     code = ("import sys\nfrom edgetraj.cli import cli\n"
-            f"try:\n    cli(['bench', {str(models['model.int8'])!r}, '--runs', '3', '--warmup', "
+            f"try:\n    cli(['bench', '--model', {str(models['model.int8'])!r}, '--runs', '3', "
+            "'--warmup', "
             "'1', '--json'], standalone_mode=False)\nfinally:\n"
             "    assert 'torch' not in sys.modules, 'bench imported torch'\n")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -118,9 +118,9 @@ def test_unknown_op_is_an_error_naming_it(tmp_path):
     assert c.unknown_ops == ["acme.ops.Frobnicate"]
     row = [n for n in c.nodes if n.unknown]
     assert [r.name for r in row] == ["frob"]
-    r = CliRunner().invoke(cli, ["budget", str(path)])
+    r = CliRunner().invoke(cli, ["budget", "--model", str(path)])
     assert r.exit_code == 2 and "Frobnicate" in r.output and "Traceback" not in r.output
-    r = CliRunner().invoke(cli, ["budget", str(path), "--allow-unknown", "--json"])
+    r = CliRunner().invoke(cli, ["budget", "--model", str(path), "--allow-unknown", "--json"])
     assert r.exit_code == 0, r.output
     assert "WARNING" in r.stderr and "Frobnicate" in r.stderr
     data = json.loads(r.stdout)
@@ -155,10 +155,10 @@ def test_symbolic_batch_and_named_dims(tmp_path):
     with pytest.raises(EdgetrajError, match="seq.*--dim seq=N"):
         count_model(seq)
     assert count_model(seq, dims={"seq": 7}).total_macs == 7 * 8 * 3
-    r = CliRunner().invoke(cli, ["budget", str(seq), "--dim", "seq=7", "--json"])
+    r = CliRunner().invoke(cli, ["budget", "--model", str(seq), "--dim", "seq=7", "--json"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["total_macs"] == 7 * 8 * 3
-    r = CliRunner().invoke(cli, ["budget", str(seq), "--dim", "seq=x"])
+    r = CliRunner().invoke(cli, ["budget", "--model", str(seq), "--dim", "seq=x"])
     assert r.exit_code == 2 and "--dim" in r.output
 
 
@@ -285,7 +285,7 @@ def test_external_data_traversal_is_refused(tmp_path, location, message):
     path = _external_model(tmp_path, location)
     with pytest.raises(EdgetrajError, match=message):
         count_model(path)
-    r = CliRunner().invoke(cli, ["budget", str(path)])
+    r = CliRunner().invoke(cli, ["budget", "--model", str(path)])
     assert r.exit_code == 2 and message in r.output and "Traceback" not in r.output
 
 
@@ -315,7 +315,7 @@ def test_non_onnx_files_are_refused_in_one_line(tmp_path):
         p.write_bytes(data)
         with pytest.raises(EdgetrajError, match=words):
             count_model(p)
-        r = CliRunner().invoke(cli, ["budget", str(p)])
+        r = CliRunner().invoke(cli, ["budget", "--model", str(p)])
         assert r.exit_code == 2, name
         assert len(r.output.strip().splitlines()) == 1 and name in r.output, r.output
     with pytest.raises(EdgetrajError, match="no such file"):
@@ -326,7 +326,7 @@ def test_size_bound_is_checked_before_reading(tmp_path):
     path = conv_model(tmp_path / "m.onnx")
     with pytest.raises(EdgetrajError, match="--max-bytes"):
         count_model(path, max_bytes=100)
-    r = CliRunner().invoke(cli, ["budget", str(path), "--max-bytes", "100"])
+    r = CliRunner().invoke(cli, ["budget", "--model", str(path), "--max-bytes", "100"])
     assert r.exit_code == 2 and "--max-bytes" in r.output
 
 
@@ -483,7 +483,8 @@ def test_cli_json_keys_exit_codes_per_layer_and_streaming(tmp_path):
     enc = conv_model(tmp_path / "enc.onnx")
     tmp = _qdq_conv_lstm(tmp_path)
     run = CliRunner().invoke
-    r = run(cli, ["budget", str(enc), "--json", "--device", "ethos-u55-256", "--fps", "10"])
+    r = run(cli, ["budget", "--model", str(enc), "--json", "--device", "ethos-u55-256", "--fps",
+                  "10"])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     for key in ("total_macs", "int8_macs", "int8_coverage", "params", "weight_bytes",
@@ -491,19 +492,19 @@ def test_cli_json_keys_exit_codes_per_layer_and_streaming(tmp_path):
         assert key in d, key
     assert d["device"] == "ethos-u55-256" and d["fps"] == 10 and d["within_budget"] is True
     assert d["total_macs"] == count_model(enc).total_macs
-    r = run(cli, ["budget", str(enc), "--per-layer"])
+    r = run(cli, ["budget", "--model", str(enc), "--per-layer"])
     assert r.exit_code == 0 and "conv" in r.stdout and "relu" in r.stdout
     assert "core MACs" in r.stdout and "convention" in r.stdout
-    r = run(cli, ["budget", str(enc), "--fps", "1e9", "--device", "rpi4-cpu"])
-    assert r.exit_code == 1 and "over budget" in r.output and "time" in r.output
+    r = run(cli, ["budget", "--model", str(enc), "--fps", "1e9", "--device", "rpi4-cpu"])
+    assert r.exit_code == 3 and "over budget" in r.output and "time" in r.output
     tiny = _device_file(tmp_path, sram_bytes="100")
-    r = run(cli, ["budget", str(enc), "--device", str(tiny), "--fps", "1"])
-    assert r.exit_code == 1 and "sram" in r.output and "time" not in r.stderr
-    r = run(cli, ["budget", str(enc), "--device", "nope"])
+    r = run(cli, ["budget", "--model", str(enc), "--device", str(tiny), "--fps", "1"])
+    assert r.exit_code == 3 and "sram" in r.output and "time" not in r.stderr
+    r = run(cli, ["budget", "--model", str(enc), "--device", "nope"])
     assert r.exit_code == 2 and "unknown device" in r.output
-    r = run(cli, ["budget", str(enc), "--fps", "0"])
+    r = run(cli, ["budget", "--model", str(enc), "--fps", "0"])
     assert r.exit_code == 2 and "--fps" in r.output
-    r = run(cli, ["budget", str(enc), "--streaming", str(enc), str(tmp), "--json"])
+    r = run(cli, ["budget", "--model", str(enc), "--streaming", str(enc), str(tmp), "--json"])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     s = d["streaming"]
@@ -515,7 +516,7 @@ def test_cli_json_keys_exit_codes_per_layer_and_streaming(tmp_path):
 def test_budget_path_never_imports_torch(tmp_path):
     path = conv_model(tmp_path / "m.onnx")
     code = ("import sys; from click.testing import CliRunner; from edgetraj.cli import cli; "
-            f"r = CliRunner().invoke(cli, ['budget', {str(path)!r}, '--json']); "
+            f"r = CliRunner().invoke(cli, ['budget', '--model', {str(path)!r}, '--json']); "
             "assert r.exit_code == 0, r.output; "
             "assert 'torch' not in sys.modules, 'torch imported'; "
             "assert 'onnxruntime' not in sys.modules, 'onnxruntime imported'")

@@ -281,7 +281,7 @@ def test_core_install_runs_predict(core_venv, exported_dir, synthetic_recording)
 @pytest.mark.slow
 def test_core_install_runs_bench(core_venv, exported_dir):
     require_command(core_venv, "bench")
-    r = edgetraj(core_venv, "bench", exported_dir / "model.fp32.onnx",
+    r = edgetraj(core_venv, "bench", "--model", exported_dir / "model.fp32.onnx", "--model",
                  exported_dir / "model.int8.onnx", "--warmup", "2", "--runs", "10", "--json")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "model.int8" in r.stdout and json.loads(r.stdout)
@@ -290,7 +290,7 @@ def test_core_install_runs_bench(core_venv, exported_dir):
 @pytest.mark.slow
 def test_core_install_runs_budget(core_venv, exported_dir):
     require_command(core_venv, "budget")
-    r = edgetraj(core_venv, "budget", exported_dir / "model.int8.onnx", "--json")
-    assert r.returncode in (0, 1), r.stderr[-3000:]  # 1: over the device's budget
+    r = edgetraj(core_venv, "budget", "--model", exported_dir / "model.int8.onnx", "--json")
+    assert r.returncode in (0, 3), r.stderr[-3000:]  # 3: over the device's budget
     res = json.loads(r.stdout)
     assert res["total_macs"] > 0 and res["within_budget"] == (r.returncode == 0)

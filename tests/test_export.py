@@ -206,12 +206,12 @@ def _cli(*args):
     return CliRunner().invoke(cli, list(args))
 
 
-def test_gate_fails_keeps_files_and_exits_1(trained_run, tmp_path):
+def test_gate_fails_keeps_files_and_exits_3(trained_run, tmp_path):
     out = tmp_path / "exp"
     res = _cli("export", "--run", str(trained_run), "--out", str(out), "--int8",
-               "--no-streaming", "--calib-samples", "8", "--max-ade-increase", "-1",
+               "--no-streaming-models", "--calib-samples", "8", "--max-ade-increase", "-1",
                "--gemm-convs", "--json")
-    assert res.exit_code == 1, res.output
+    assert res.exit_code == 3, res.output
     # stdout is the report as JSON (nothing else on it); the verdict line is on stderr
     assert json.loads(res.stdout)["status"] == "failed"
     (line,) = [ln for ln in res.stderr.splitlines() if ln.startswith("edgetraj: error:")]

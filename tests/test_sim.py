@@ -293,7 +293,7 @@ def test_cli_simulate_then_inspect(tmp_path):
                                  "--seed", "4", "--quiet"])
     assert r.exit_code == 0, r.output
     assert "12 frames" in r.output
-    r = CliRunner().invoke(cli, ["inspect", str(out)])
+    r = CliRunner().invoke(cli, ["inspect", "--data", str(out)])
     assert r.exit_code == 0 and "usable      yes" in r.output
     r = CliRunner().invoke(cli, ["simulate", "--out", str(out), "--frames", "12", "--quiet"])
     assert r.exit_code == 2

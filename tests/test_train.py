@@ -160,17 +160,17 @@ def test_bad_config_and_paths_exit_2(tmp_path, synthetic_recording):
 
 def test_inspect_cli(reference_table, synthetic_recording, tmp_path):
     runner = CliRunner()
-    r = runner.invoke(cli, ["inspect", str(reference_table), "--json"])
+    r = runner.invoke(cli, ["inspect", "--data", str(reference_table), "--json"])
     assert r.exit_code == 0, r.output
     rep = json.loads(r.output)
     assert rep["frames"] == 60 and rep["images_present"] == 0 and rep["usable"]
     assert any("outlier" in p for p in rep["problems"])
-    r = runner.invoke(cli, ["inspect", str(synthetic_recording)])
+    r = runner.invoke(cli, ["inspect", "--data", str(synthetic_recording)])
     assert r.exit_code == 0 and "80 present" in r.output
     bad = tmp_path / "bad.tsv"
     lines = reference_table.read_text().splitlines()
     bad.write_text("\n".join([lines[0], lines[2], lines[1]] + lines[3:]) + "\n")
-    r = runner.invoke(cli, ["inspect", str(bad)])
+    r = runner.invoke(cli, ["inspect", "--data", str(bad)])
     assert r.exit_code == 2 and "time not increasing" in r.output
 
 
