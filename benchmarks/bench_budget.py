@@ -75,7 +75,7 @@ def main(argv=None) -> int:
                 "count_and_verdict": _times(
                     lambda p=path: verdict(count_model(p), device, 10), args.repeats),
             }
-        cli = [str(Path(sys.executable).with_name("edgetraj")), "budget",
+        cli = [str(Path(sys.executable).with_name("edgetraj")), "budget", "--model",
                str(export / "model.int8.onnx"), "--json"]
         cli_t = _times(lambda: subprocess.run(cli, capture_output=True, check=False),
                        max(3, args.repeats // 4))

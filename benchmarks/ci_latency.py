@@ -6,7 +6,8 @@ Trains the default architecture for one epoch on the synthetic recording, export
 INT8 (`edgetraj.export.pipeline.export_run`), then runs both interleaved on 2 pinned cores and prints
 the table. The verdict is the median over rounds of INT8 time / FP32 time in the same round,
 which shrugs off drift and outliers on a shared machine; if it is not below --max-ratio the
-bench is repeated (up to --attempts) before failing with exit code 1. Set-up problems exit 2.
+bench is repeated (up to --attempts) before failing with exit code 3, edgetraj's code for a
+failed verdict. Set-up problems exit 2; exit 1 is a crash (a bug), as for `edgetraj`.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"ci_latency: FAIL: INT8/FP32 on the window model was not below {args.max_ratio} "
           f"(INT8 not faster enough) in {args.attempts} interleaved attempts (median per-round "
           f"ratios {', '.join(f'{x:.3f}' for x in ratios)})", file=sys.stderr)
-    return 1
+    return 3
 
 
 if __name__ == "__main__":

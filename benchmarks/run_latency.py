@@ -88,18 +88,18 @@ def simulator_figures(work: Path, frames: int) -> dict:
 
 
 def soak_figures(model: Path, runs: int, threads: int) -> dict:
-    """`edgetraj bench MODEL --runs N --json` in its own, torch-free process (as a user
-    runs it), for the RSS after warm-up vs at the end."""
+    """`edgetraj bench --model MODEL --runs N --json` in its own, torch-free process (as a
+    user runs it), for the RSS after warm-up vs at the end."""
     import json
     import subprocess
 
-    print(f"run_latency: soak, edgetraj bench {model.name} --runs {runs} ...", file=sys.stderr,
-          flush=True)
-    cmd = [sys.executable, "-c", "from edgetraj.cli import main; main()", "bench", str(model),
-           "--runs", str(runs), "--threads", str(threads), "--json"]
+    print(f"run_latency: soak, edgetraj bench --model {model.name} --runs {runs} ...",
+          file=sys.stderr, flush=True)
+    cmd = [sys.executable, "-c", "from edgetraj.cli import main; main()", "bench", "--model",
+           str(model), "--runs", str(runs), "--threads", str(threads), "--json"]
     res = subprocess.run(cmd, capture_output=True, text=True, check=True)
     s = json.loads(res.stdout)
-    return {"command": f"edgetraj bench {model.name} --runs {runs} --threads {threads}",
+    return {"command": f"edgetraj bench --model {model.name} --runs {runs} --threads {threads}",
             "runs": runs, "memory": s["memory"], "spinning": s["settings"]["ort_spinning"],
             **{k: s["models"][0][k] for k in ("p50_ms", "p90_ms", "p99_ms")}}
 

@@ -1,10 +1,12 @@
 """The main job end to end on the embedded default data, as a user would type it.
 
-    simulate (Level 1) -> inspect -> train -> evaluate -> export --int8 -> budget -> bench
-    -> predict
+    simulate (Level 1) -> inspect -> train -> evaluate -> export (FP32 + INT8) -> budget
+    -> bench -> predict
 
-Each stage is the real `edgetraj` command in a subprocess; the script stops at the first
-failure with that command's exit code, and ends with a summary a person can read.
+Each stage is the real `edgetraj` command in a subprocess. A user error or a crash (exit 2
+or 1) stops the script with that command's exit code; a failed verdict (exit 3: the INT8
+accuracy gate, over budget) is a result to show, so the script goes on, says so in the
+summary and exits 3 at the end. The summary is for a person to read.
 Everything goes under demo/ (recreated on every run). Takes about 5 minutes on 2 cores.
 """
 
@@ -24,6 +26,7 @@ EDGETRAJ = str(Path(sys.executable).with_name("edgetraj"))
 # Demo-sized training: the paper's ranges allow 10-40 epochs; 12 with early stopping fits
 # the 5-minute budget on 2 cores.
 TRAIN_SETTINGS = ["--set", "train.epochs=12", "--set", "train.patience=4"]
+EXIT_VERDICT_FAILED = 3  # edgetraj's exit code for a failed verdict (`edgetraj --help`)
 
 
 def run(stage: str, args: list[str], timings: dict, capture_json: bool = False):
@@ -32,9 +35,12 @@ def run(stage: str, args: list[str], timings: dict, capture_json: bool = False):
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, stdout=subprocess.PIPE if capture_json else None, text=True)
     timings[stage] = time.perf_counter() - t0
-    if proc.returncode != 0:
+    if proc.returncode not in (0, EXIT_VERDICT_FAILED):
         print(f"\ndemo: stage '{stage}' failed with exit code {proc.returncode}", file=sys.stderr)
         sys.exit(proc.returncode)
+    if proc.returncode == EXIT_VERDICT_FAILED:
+        print(f"demo: stage '{stage}': the verdict failed; going on to show the rest",
+              file=sys.stderr)
     if capture_json:
         return json.loads(proc.stdout)
     return None
@@ -49,19 +55,20 @@ def main() -> None:
     t_start = time.perf_counter()
 
     run("simulate", ["simulate", "--level", "1", "--out", str(rec), "--seed", "0"], timings)
-    insp = run("inspect", ["inspect", str(rec), "--json"], timings, capture_json=True)
+    insp = run("inspect", ["inspect", "--data", str(rec), "--json"], timings, capture_json=True)
     run("train", ["train", "--data", str(rec), "--out", str(run_dir), *TRAIN_SETTINGS], timings)
     ev = run("evaluate", ["evaluate", "--run", str(run_dir), "--data", str(rec), "--json",
                           "--plot", str(OUT / "test_paths.png")], timings, capture_json=True)
 
-    exp = run("export", ["export", "--run", str(run_dir), "--out", str(export), "--int8",
-                         "--json"], timings, capture_json=True)
-    budget = run("budget", ["budget", str(export / "model.int8.onnx"), "--fps", "10", "--json",
-                            "--streaming", str(export / "encoder.int8.onnx"),
+    exp = run("export", ["export", "--run", str(run_dir), "--out", str(export), "--json"],
+              timings, capture_json=True)
+    budget = run("budget", ["budget", "--model", str(export / "model.int8.onnx"), "--fps", "10",
+                            "--json", "--streaming", str(export / "encoder.int8.onnx"),
                             str(export / "temporal.int8.onnx")], timings, capture_json=True)
-    bench = run("bench", ["bench", str(export / "model.fp32.onnx"), str(export / "model.int8.onnx"),
-                          str(export / "step.int8.onnx"), "--runs", "300", "--warmup", "30",
-                          "--json"], timings, capture_json=True)
+    bench = run("bench", ["bench", "--model", str(export / "model.fp32.onnx"),
+                          "--model", str(export / "model.int8.onnx"),
+                          "--model", str(export / "step.int8.onnx"), "--runs", "300",
+                          "--warmup", "30", "--json"], timings, capture_json=True)
     pr = run("predict", ["predict", "--model", str(export / "model.int8.onnx"), "--data", str(rec),
                          "--out", str(pred_dir), "--video", "--every", "50", "--json"], timings,
              capture_json=True)
@@ -97,6 +104,8 @@ def main() -> None:
           f"video {pred_dir / 'predictions.mp4'}")
     print("time      " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items())
           + f"; total {total:.0f} s")
+    if exp["status"] != "ok" or not budget["within_budget_overall"]:
+        sys.exit(EXIT_VERDICT_FAILED)
 
 
 if __name__ == "__main__":
