@@ -19,16 +19,19 @@ from edgetraj.errors import EdgetrajError
 
 # Exit 1 is what Python gives an uncaught exception, so it only ever means a bug; click's own
 # usage errors exit 2 like EdgetrajError; a verdict that failed gets a code of its own so a
-# script can tell "the model does not fit" from "I called it wrong".
+# script can tell "the model does not fit" from "I called it wrong". Ctrl-C, which click
+# would turn into 1, gets the shell's 128 + SIGINT.
 EXIT_USER_ERROR = 2
 EXIT_VERDICT_FAILED = 3
+EXIT_INTERRUPTED = 130
 EXIT_CODES = """\b
 Exit codes:
-  0  success
-  1  crash: a bug in edgetraj (the traceback says where)
-  2  user error: a bad option, value or input file (one line on stderr)
-  3  the verdict failed: over budget (budget), INT8 accuracy gate failed
-     (export); the report is still printed and the files are kept
+  0    success
+  1    crash: a bug in edgetraj (the traceback says where)
+  2    user error: a bad option, value or input file (one line on stderr)
+  3    the verdict failed: over budget (budget), INT8 accuracy gate failed
+       (export); the report is still printed and the files are kept
+  130  interrupted (ctrl-C); files being written are left as they were
 """
 
 
@@ -41,7 +44,8 @@ class _Command(click.Command):
 
 
 class _Group(click.Group):
-    """Turns a user mistake (EdgetrajError) into one line on stderr and its exit code."""
+    """Turns a user mistake (EdgetrajError) into one line on stderr and its exit code, and
+    ctrl-C into EXIT_INTERRUPTED; anything else propagates (exit 1, with its traceback)."""
 
     command_class = _Command
 
@@ -51,6 +55,9 @@ class _Group(click.Group):
         except EdgetrajError as e:
             click.echo(f"edgetraj: error: {e}", err=True)
             ctx.exit(e.exit_code)
+        except KeyboardInterrupt:
+            click.echo("edgetraj: interrupted", err=True)
+            ctx.exit(EXIT_INTERRUPTED)
 
 
 @click.group(cls=_Group, epilog=EXIT_CODES)

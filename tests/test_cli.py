@@ -1,6 +1,6 @@
 """The CLI grammar itself (issue 18): named inputs only, --json everywhere and strict, help on
 every option, one meaning of --streaming, and the exit codes 2 (user error), 3 (verdict
-failed) and 1 (a crash, i.e. a bug).
+failed), 130 (ctrl-C) and 1 (a crash, i.e. a bug).
 
 The grammar checks introspect the click command objects, so a verb or option added later is
 checked too; the exit codes and the JSON are checked on real small inputs.
@@ -11,6 +11,7 @@ from __future__ import annotations
 import inspect
 import json
 import math
+import re
 
 import click
 import numpy as np
@@ -19,7 +20,13 @@ from click.testing import CliRunner
 from onnx import TensorProto, helper
 
 from edgetraj.atomic import to_json, write_json
-from edgetraj.cli import EXIT_CODES, EXIT_USER_ERROR, EXIT_VERDICT_FAILED, cli
+from edgetraj.cli import (
+    EXIT_CODES,
+    EXIT_INTERRUPTED,
+    EXIT_USER_ERROR,
+    EXIT_VERDICT_FAILED,
+    cli,
+)
 from edgetraj.testing import random_weight, save_graph
 
 VERBS = sorted(cli.commands)
@@ -65,8 +72,9 @@ def test_every_verb_documents_the_exit_codes(verb):
     r = CliRunner().invoke(cli, [verb, "--help"])
     assert r.exit_code == 0, r.output
     assert "Exit codes:" in r.output
-    for code in ("0  success", "1  crash", "2  user error", "3  the verdict failed"):
-        assert code in r.output, (verb, code)
+    for code, meaning in ((0, "success"), (1, "crash"), (2, "user error"),
+                          (3, "the verdict failed"), (130, "interrupted")):
+        assert re.search(rf"^\s+{code}\s+{meaning}", r.output, re.M), (verb, code)
     assert cli.commands[verb].epilog == EXIT_CODES
 
 
@@ -154,6 +162,17 @@ def test_a_crash_is_exit_1_with_its_traceback_not_a_user_error(monkeypatch):
     r = CliRunner().invoke(cli, ["inspect", "--data", "rec"])
     assert r.exit_code == 1 and isinstance(r.exception, ZeroDivisionError), r.output
     assert "edgetraj: error:" not in r.output  # not dressed up as the user's mistake
+
+
+def test_ctrl_c_is_exit_130_not_a_crash(monkeypatch):
+    import edgetraj.data.inspect_recording as inspect_module
+
+    def interrupted(path):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(inspect_module, "inspect_recording", interrupted)
+    r = CliRunner().invoke(cli, ["inspect", "--data", "rec"])
+    assert r.exit_code == EXIT_INTERRUPTED == 130 and "interrupted" in r.output, r.output
 
 
 # --- strict JSON -------------------------------------------------------------------------
