@@ -349,9 +349,9 @@ def test_bad_streaming_pairs(model_path, pair, msg):
 
 
 @pytest.mark.parametrize("args", [
-    ["model.fp32", "--threads", "0"],
-    ["model.fp32", "--threads", "99"],
-    ["odd:float_input"],
+    ["--model", "model.fp32", "--threads", "0"],
+    ["--model", "model.fp32", "--threads", "99"],
+    ["--model", "odd:float_input"],
     ["--streaming", "encoder.fp32", "odd:temporal7"],
 ])
 def test_cli_bad_input_is_one_line_exit_2(model_path, args):
@@ -369,7 +369,8 @@ def test_cli_bad_input_is_one_line_exit_2(model_path, args):
 
 def test_cli_json_and_markdown(models, tmp_path):
     runner = CliRunner()
-    args = ["bench", str(models["model.fp32"]), str(models["model.int8"]), "--warmup", "1",
+    args = ["bench", "--model", str(models["model.fp32"]), "--model", str(models["model.int8"]),
+            "--warmup", "1",
             "--runs", "4", "--streaming", str(models["encoder.int8"]),
             str(models["temporal.int8"])]
     res = runner.invoke(cli, args + ["--json"])
@@ -384,7 +385,8 @@ def test_cli_json_and_markdown(models, tmp_path):
 
 def test_bench_never_imports_torch(models):
     code = ("import sys\nfrom edgetraj.cli import cli\n"
-            f"try:\n    cli(['bench', {str(models['model.int8'])!r}, '--runs', '3', '--warmup', "
+            f"try:\n    cli(['bench', '--model', {str(models['model.int8'])!r}, '--runs', '3', "
+            "'--warmup', "
             "'1', '--json'], standalone_mode=False)\nfinally:\n"
             "    assert 'torch' not in sys.modules, 'bench imported torch'\n")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
