@@ -90,10 +90,9 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
                                if len(missing) > 1 else ""))
     p = Predictor(model, threads=threads)
     ahead_m = recording_camera_ahead_m(rec.root)  # where the camera was, for the drawings
-    # the model's camera, from the metadata the Predictor read (0 for files exported before
-    # the key existed; a streaming pair: the encoder's, which sees the frames)
-    meta = p.metadata.get("encoder", p.metadata)
-    trained = float(meta.get("edgetraj.camera_ahead_m", 0.0))
+    # the model's camera (a streaming pair: the encoder's, which sees the frames; 0 for
+    # files exported before the key existed)
+    trained = p.spec.camera_ahead_m
     if abs(trained - ahead_m) > 1e-9:  # the model would predict from frames it never saw
         raise EdgetrajError(f"{rec.root}: frames from a camera {ahead_m:g} m ahead of the ego, "
                             f"but {_describe(model)} was trained on a camera {trained:g} m "

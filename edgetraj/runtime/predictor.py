@@ -7,15 +7,16 @@
     for bgr, t in camera:                                      # the car's loop
         traj = p.push(bgr, t)                                  # None until n frames are in
 
-Everything the predictor needs comes from the model files' edgetraj metadata (input size,
-n_past, horizon, offsets, odometry), so a model and its preprocessing cannot drift apart.
+Everything the predictor needs comes from the model files' `ModelSpec` (their edgetraj.*
+metadata: input size, n_past, horizon, offsets, odometry, I/O names), so a model and its
+preprocessing cannot drift apart.
 Frames are preprocessed by `edgetraj.data.frames.preprocess_frame`, the same function training
 used. With the streaming pair each frame goes through the encoder once and its feature is
 cached; the temporal head runs on the last n features (the window model instead reruns the
 whole window on every push). The step model does a push in one session run: the new frame
 and the LSTM state of the n-1 unfinished windows in, the trajectory and the next state out
-(see edgetraj/export/pipeline.py, `_step_module`); it is the fastest way to stream, and its outputs
-equal the window model's (FP32 parity is checked at export).
+(`edgetraj.export.torch_wrappers.step_module`); it is the fastest way to stream, and its
+outputs equal the window model's (FP32 parity is checked at export).
 
 Mistakes fail loudly: a frame of the wrong size or channel count, a timestamp not after the
 previous one, a model without edgetraj metadata, an encoder and a head that do not belong
@@ -35,26 +36,33 @@ import numpy as np
 from edgetraj.data.camera import IMAGE_HEIGHT, IMAGE_WIDTH
 from edgetraj.data.frames import preprocess_frame
 from edgetraj.errors import EdgetrajError
-from edgetraj.runtime.onnx_metadata import read_metadata
+from edgetraj.runtime.model_spec import (
+    FEATURE,
+    FEATURES,
+    FRAME,
+    FRAMES,
+    ODOMETRY,
+    PREFIX,
+    STATE_C,
+    STATE_H,
+    TRAJECTORY,
+    ModelSpec,
+)
 
-P = "edgetraj."
-# Keys an encoder and its temporal head (or a window model's view of the data) must share.
+# What an encoder and its temporal head (exported together) must share.
 _SHARED = ("n_past", "horizon", "dt", "image_width", "image_height", "odometry",
            "feature_size", "precision")
 
 
-def _check_kind(meta: dict, path: Path, want: str | tuple) -> str:
-    kind = meta.get(P + "kind")
+def _check_kind(spec: ModelSpec, want: str | tuple) -> str:
     wants = (want,) if isinstance(want, str) else want
-    if kind not in wants:
-        raise EdgetrajError(f"{path}: edgetraj.kind is {kind!r}, expected "
+    if spec.kind not in wants:
+        raise EdgetrajError(f"{spec.source}: {PREFIX}kind is {spec.kind!r}, expected "
                             f"{' or '.join(map(repr, wants))}"
                             + (" (pass the encoder and temporal files as a pair)"
-                               if kind in ("encoder", "temporal") and "window" in wants else ""))
-    for key in ("n_past", "horizon", "dt", "image_width", "image_height", "offsets_s"):
-        if P + key not in meta:
-            raise EdgetrajError(f"{path}: metadata lacks {P}{key} (re-export the model)")
-    return kind
+                               if spec.kind in ("encoder", "temporal") and "window" in wants
+                               else ""))
+    return spec.kind
 
 
 class Predictor:
@@ -64,8 +72,8 @@ class Predictor:
     `source_size` is the camera's (width, height): frames of any other size are refused
     (None accepts any 4:3 frame, resized like training's frame cache does).
     `threads` / `spinning` go to `edgetraj.runtime.session.make_session`. Spinning defaults
-    to off: it bought ~20 % p50 only on an otherwise idle machine and cost a 3x longer p90
-    whenever anything else ran (docs/bench.md); pass spinning=True on a dedicated device.
+    to off: on a machine where anything else runs it made the tail ~3x longer (docs/bench.md);
+    pass spinning=True on a dedicated device.
     """
 
     def __init__(self, model, threads: int = 2, spinning: bool | None = None,
@@ -80,81 +88,66 @@ class Predictor:
                 raise EdgetrajError(f"model: expected a window model or an (encoder, temporal) "
                                     f"pair, got {len(paths)} paths")
         self.paths = paths
-        metas = [read_metadata(p) for p in paths]
+        self.specs = tuple(ModelSpec.from_path(p) for p in paths)
         if len(paths) == 1:
-            self.kind = _check_kind(metas[0], paths[0], ("window", "step"))
+            self.kind = _check_kind(self.specs[0], ("window", "step"))
         else:
-            _check_kind(metas[0], paths[0], "encoder")
-            _check_kind(metas[1], paths[1], "temporal")
+            enc, tmp = self.specs
+            _check_kind(enc, "encoder")
+            _check_kind(tmp, "temporal")
             for key in _SHARED:
-                a, b = metas[0].get(P + key), metas[1].get(P + key)
+                a, b = getattr(enc, key), getattr(tmp, key)
                 if a != b:
-                    raise EdgetrajError(f"{paths[1]}: {P}{key} is {b!r} but the encoder "
+                    raise EdgetrajError(f"{paths[1]}: {PREFIX}{key} is {b!r} but the encoder "
                                         f"{paths[0]} has {a!r}: not an encoder/temporal pair")
-            if metas[0].get(P + "config") != metas[1].get(P + "config"):
+            if enc.config != tmp.config:
                 raise EdgetrajError(f"{paths[1]}: exported from another run than the encoder "
                                     f"{paths[0]} (edgetraj.config differs)")
             self.kind = "streaming"
-        m = metas[-1]
-        self.metadata = metas[0] if len(metas) == 1 else {"encoder": metas[0], "temporal": metas[1]}
-        self.n_past = int(m[P + "n_past"])
-        self.horizon = int(m[P + "horizon"])
-        self.dt = float(m[P + "dt"])
-        self.offsets_s = np.asarray(m[P + "offsets_s"], dtype=np.float64)
-        self.width = int(m[P + "image_width"])
-        self.height = int(m[P + "image_height"])
-        self.uses_odometry = bool(m.get(P + "odometry", False))
-        self.precision = m.get(P + "precision")
+        # the encoder's spec for a pair: it sees the frames (size, camera); the rest is shared
+        self.spec = self.specs[0]
+        self.n_past = self.spec.n_past
+        self.horizon = self.spec.horizon
+        self.dt = self.spec.dt
+        self.offsets_s = np.asarray(self.spec.offsets_s, dtype=np.float64)
+        self.width = self.spec.image_width
+        self.height = self.spec.image_height
+        self.uses_odometry = self.spec.odometry
+        self.precision = self.spec.precision
         self.source_size = None if source_size is None else tuple(int(v) for v in source_size)
-        if len(self.offsets_s) != self.horizon:
-            raise EdgetrajError(f"{paths[-1]}: {P}offsets_s has {len(self.offsets_s)} entries, "
-                                f"horizon is {self.horizon}")
         if spinning is None:
             spinning = False
         self.sessions = [make_session(p, threads=threads, spinning=spinning) for p in paths]
-        self._check_io()
+        for spec, sess in zip(self.specs, self.sessions, strict=True):
+            spec.check_io([i.name for i in sess.get_inputs()],
+                          [o.name for o in sess.get_outputs()],
+                          shapes={i.name: i.shape for i in sess.get_inputs()})
         if self.kind == "step":
-            shape = self.sessions[0].get_inputs()[1].shape
+            shape = next(i.shape for i in self.sessions[0].get_inputs() if i.name == STATE_H)
             if not all(isinstance(k, int) and k > 0 for k in shape) or shape[1] != self.n_past - 1:
                 raise EdgetrajError(f"{paths[0]}: state input shape {shape} is not "
                                     f"(layers, n_past - 1 = {self.n_past - 1}, hidden)")
             self._state_shape = tuple(shape)
-            # a cca-prior step model takes [previous, new] odometry (1, 2, 2): two speeds
-            # give the acceleration; every other model the new frame's (1, 2)
-            odo_in = [i for i in self.sessions[0].get_inputs() if i.name == "odometry"]
-            self._step_odo_frames = 2 if odo_in and len(odo_in[0].shape) == 3 else 1
         self.reset()
 
-    # -- model I/O ---------------------------------------------------------------------------
+    @property
+    def metadata(self) -> dict:
+        """The files' edgetraj.* metadata as typed values (for a pair: {"encoder": ...,
+        "temporal": ...}); `spec` / `specs` hold the same as ModelSpec."""
+        metas = [s.typed_props() for s in self.specs]
+        return metas[0] if len(metas) == 1 else {"encoder": metas[0], "temporal": metas[1]}
 
-    def _check_io(self) -> None:
-        """The graphs' inputs must be what the metadata says (names of the contract)."""
-        want = {"window": [("frames",)], "step": [("frame", "state_h", "state_c")],
-                "streaming": [("frame",), ("features",)]}[self.kind]
-        for sess, names, path in zip(self.sessions, want, self.paths, strict=True):
-            got = {i.name for i in sess.get_inputs()}
-            expect = set(names) | ({"odometry"} if self.uses_odometry and
-                                   names != ("frame",) else set())
-            if got != expect:
-                raise EdgetrajError(f"{path}: graph inputs {sorted(got)} do not match the "
-                                    f"metadata (expected {sorted(expect)})")
-        outs = [o.name for o in self.sessions[-1].get_outputs()]
-        if outs[0] != "trajectory":
-            raise EdgetrajError(f"{self.paths[-1]}: first output is {outs[0]!r}, "
-                                "expected 'trajectory'")
-        if self.kind == "step" and outs[1:3] != ["state_h_out", "state_c_out"]:
-            raise EdgetrajError(f"{self.paths[0]}: outputs {outs} lack the next state "
-                                "(state_h_out, state_c_out)")
+    # -- model I/O ---------------------------------------------------------------------------
 
     def _step(self, image: np.ndarray, odometry, state: tuple, previous=None) -> tuple:
         """One step-model run: (trajectory (1, 2H), (state_h, state_c)). `odometry` is the
         new frame's (1, 2); `previous` the frame before's (1, 2), if any."""
-        feeds = {"frame": image[None], "state_h": state[0], "state_c": state[1]}
+        feeds = {FRAME: image[None], STATE_H: state[0], STATE_C: state[1]}
         if self.uses_odometry:
-            if self._step_odo_frames == 2:
+            if self.spec.step_odometry_frames == 2:
                 odometry = np.concatenate([odometry if previous is None else previous,
                                            odometry])[None]
-            feeds["odometry"] = odometry
+            feeds[ODOMETRY] = odometry
         y, h, c = self.sessions[0].run(None, feeds)
         return y, (h, c)
 
@@ -165,15 +158,15 @@ class Predictor:
     def _run_trajectory(self, sess, name: str, x: np.ndarray, odometry) -> np.ndarray:
         feeds = {name: x}
         if self.uses_odometry:
-            feeds["odometry"] = odometry
-        y = sess.run(["trajectory"], feeds)[0]
+            feeds[ODOMETRY] = odometry
+        y = sess.run([TRAJECTORY], feeds)[0]
         return np.asarray(y, dtype=np.float32).reshape(len(x), self.horizon, 2)
 
     def _encode(self, images: np.ndarray) -> np.ndarray:
         enc = self.sessions[0]
         if isinstance(enc.get_inputs()[0].shape[0], int) and len(images) > 1:  # fixed batch
             return np.concatenate([self._encode(im[None]) for im in images])
-        return np.asarray(enc.run(["feature"], {"frame": images})[0], np.float32)
+        return np.asarray(enc.run([FEATURE], {FRAME: images})[0], np.float32)
 
     # -- input checks ------------------------------------------------------------------------
 
@@ -229,7 +222,7 @@ class Predictor:
         odo = self._odometry(odometry, self.n_past, "odometry")
         odo = None if odo is None else odo[None]
         if self.kind == "window":
-            return self._run_trajectory(self.sessions[0], "frames", images[None], odo)[0]
+            return self._run_trajectory(self.sessions[0], FRAMES, images[None], odo)[0]
         if self.kind == "step":  # n steps from a zero state: the stream's state is untouched
             state = self._zero_state()
             for k in range(self.n_past):
@@ -237,7 +230,7 @@ class Predictor:
                                       None if odo is None or k == 0 else odo[:, k - 1])
             return np.asarray(y, np.float32).reshape(self.horizon, 2)
         feats = self._encode(images)  # the encoder's batch axis takes the n frames at once
-        return self._run_trajectory(self.sessions[1], "features", feats[None], odo)[0]
+        return self._run_trajectory(self.sessions[1], FEATURES, feats[None], odo)[0]
 
     def reset(self) -> None:
         """Forget the stream (a new drive, or a gap the model must not bridge)."""
@@ -292,5 +285,5 @@ class Predictor:
             return None
         x = np.stack(self._cache)[None]
         odo_w = np.stack(self._odo)[None] if self.uses_odometry else None
-        name = "frames" if self.kind == "window" else "features"
+        name = FRAMES if self.kind == "window" else FEATURES
         return self._run_trajectory(self.sessions[-1], name, x, odo_w)[0]
