@@ -33,6 +33,7 @@ import numpy as np
 from edgetraj import __version__
 from edgetraj.atomic import write_json
 from edgetraj.errors import EdgetrajError
+from edgetraj.export.onnx_passes import CELLS, drop_zero_lstm_states
 
 OPSET = 17
 EXPORT_BATCH = 2  # a batch-1 example can freeze the batch dimension at 1; test 1 and 3
@@ -176,11 +177,6 @@ def _short_prior_(temporal) -> None:
     temporal.output = types.MethodType(output, temporal)
 
 
-# The step model's recurrent gemms are named after this module attribute: quantize.py keeps
-# them out of static quantization and treats them like the LSTM (see quantize.recurrent_gemms).
-CELLS = "lstm_cells"
-
-
 def _step_module(encoder, temporal, n: int):
     """The streaming step: one new frame + the recurrent state -> trajectory + next state.
 
@@ -276,46 +272,6 @@ def _torch_export(module, args: tuple, path: Path, input_names: list[str],
     model = onnx.load(str(path))
     if drop_zero_lstm_states(model):
         onnx.save(model, str(path))
-
-
-def drop_zero_lstm_states(model) -> int:
-    """Remove the all-zero initial h/c the exporter builds for each LSTM (Shape -> Gather ->
-    Concat -> ConstantOfShape -> Slice, per layer, every call): an absent initial state *is*
-    zero in ONNX. Fewer tiny ops matter for the streaming head, whose cost is per-op
-    overhead. Returns the number of LSTM inputs dropped."""
-    from onnx import numpy_helper
-
-    g = model.graph
-    producer = {o: n for n in g.node for o in n.output}
-
-    def is_zeros(name: str) -> bool:
-        n = producer.get(name)
-        while n is not None and n.op_type in ("Slice", "Split", "Squeeze", "Unsqueeze"):
-            n = producer.get(n.input[0])
-        if n is None or n.op_type != "ConstantOfShape":
-            return False
-        value = [a for a in n.attribute if a.name == "value"]
-        return not value or not numpy_helper.to_array(value[0].t).any()
-
-    dropped = 0
-    for n in g.node:
-        if n.op_type == "LSTM":
-            for i in (5, 6):
-                if len(n.input) > i and n.input[i] and is_zeros(n.input[i]):
-                    n.input[i] = ""
-                    dropped += 1
-            while n.input and not n.input[-1]:  # trailing empty optional inputs: not needed
-                n.input.pop()
-    # prune nodes whose outputs nobody uses any more
-    outputs = {o.name for o in g.output}
-    while True:
-        used = {i for m in g.node for i in m.input} | outputs
-        dead = [m for m in g.node if not any(o in used for o in m.output)]
-        if not dead:
-            break
-        for m in dead:
-            g.node.remove(m)
-    return dropped
 
 
 # ---- data ---------------------------------------------------------------------------------

@@ -36,6 +36,15 @@ from pathlib import Path
 import numpy as np
 
 from edgetraj.errors import EdgetrajError
+from edgetraj.export.onnx_passes import (
+    GEMM_CONV_MIN_K,
+    GraphIndex,
+    gemm_path_convs,
+    gemm_to_matmul,
+    output_layers,
+    recurrent_gemms,
+    uint8_input_dq,
+)
 
 CALIBRATIONS = ("minmax", "entropy", "percentile")
 # Relu and Flatten too: a quantized Relu right after a conv/gemm is removed and its range
@@ -99,7 +108,7 @@ def choose_types(cpu: dict, gemm_convs: bool = False) -> dict:
     if gemm_convs and amx:
         gemm_why = (f"asked for, AMX-INT8 present: convs with K >= {GEMM_CONV_MIN_K} take ORT's "
                     "im2col + QGEMM path (weight zero point -1, exact; see "
-                    "quantize.gemm_path_convs)")
+                    "onnx_passes.gemm_path_convs)")
     elif gemm_convs:
         gemm_why = "asked for, but no AMX-INT8: every conv on ORT's symmetric-weight VNNI kernel"
     else:
@@ -206,68 +215,6 @@ def quantize_model(fp32_path: Path, out_path: Path, inputs: dict[str, np.ndarray
     return model
 
 
-def gemm_to_matmul(model, skip: list[str]) -> list[str]:
-    """Rewrite each Gemm (a torch Linear: transB=1, alpha=beta=1) not in `skip` as
-    MatMul(x, W^T) + Add(b), the form ORT's dynamic quantizer understands (it has no Gemm
-    handler). Returns the new MatMul node names."""
-    from onnx import helper, numpy_helper
-
-    g = model.graph
-    inits = {t.name: t for t in g.initializer}
-    names = []
-    for n in list(g.node):
-        if n.op_type != "Gemm" or n.name in skip or n.input[1] not in inits:
-            continue
-        attrs = {a.name: helper.get_attribute_value(a) for a in n.attribute}
-        if (attrs.get("transA", 0), attrs.get("transB", 0), attrs.get("alpha", 1.0),
-                attrs.get("beta", 1.0)) != (0, 1, 1.0, 1.0) or len(n.input) < 3:
-            continue
-        w = numpy_helper.to_array(inits[n.input[1]])
-        wt = numpy_helper.from_array(np.ascontiguousarray(w.T), f"{n.input[1]}_T")
-        g.initializer.append(wt)
-        mm = helper.make_node("MatMul", [n.input[0], wt.name], [f"{n.output[0]}_mm"],
-                              name=f"{n.name}_MatMul")
-        add = helper.make_node("Add", [mm.output[0], n.input[2]], [n.output[0]],
-                               name=f"{n.name}_Add")
-        i = list(g.node).index(n)
-        g.node.remove(n)
-        g.node.insert(i, add)
-        g.node.insert(i, mm)
-        names.append(mm.name)
-    used = {i for n in g.node for i in n.input}
-    for t in [t for t in g.initializer if t.name not in used]:
-        g.initializer.remove(t)
-    return names
-
-
-def recurrent_gemms(model) -> list[str]:
-    """The Gemm nodes of the step model's LSTM cells (export.CELLS in their names)."""
-    return [n.name for n in model.graph.node
-            if n.op_type == "Gemm" and "/lstm_cells." in n.name]
-
-
-def output_layers(model) -> list[str]:
-    """The Gemm/MatMul nodes that produce a float graph output (through element-wise or
-    shape ops only): the trajectory layer. They stay FP32: quantizing the output to 8 bits
-    would put a ~range/255 step on every coordinate, for no speed (a 2H-wide layer)."""
-    g = model.graph
-    producer = {o: n for n in g.node for o in n.output}
-    passthrough = {"Mul", "Add", "Sub", "Div", "Reshape", "Squeeze", "Unsqueeze", "Identity",
-                   "Flatten"}
-    names, todo, seen = [], [o.name for o in g.output], set()
-    while todo:
-        t = todo.pop()
-        n = producer.get(t)
-        if n is None or n.name in seen:
-            continue
-        seen.add(n.name)
-        if n.op_type in ("Gemm", "MatMul"):
-            names.append(n.name)
-        elif n.op_type in passthrough:
-            todo += [i for i in n.input if i in producer]
-    return names
-
-
 def _entropy_ranges(pre: Path, inputs: dict[str, np.ndarray], cache: Path) -> Path:
     """Entropy calibration with a real search. quantize_static builds its EntropyCalibrater
     with 128 histogram bins for 128 quantized bins, so the only candidate threshold is the
@@ -283,106 +230,6 @@ def _entropy_ranges(pre: Path, inputs: dict[str, np.ndarray], cache: Path) -> Pa
     calibrator.collect_data(ArrayReader(inputs))
     save_tensors_data(calibrator.compute_data(), cache)
     return cache
-
-
-# Convs whose weight matrix has at least this many rows (input channels x kernel area) get
-# the zero-point rewrite below on CPUs with AMX-INT8.
-GEMM_CONV_MIN_K = 512
-
-
-def gemm_path_convs(model, min_k: int = GEMM_CONV_MIN_K) -> list[str]:
-    """Move the big convs from ORT's symmetric-weight int8 conv kernel to its im2col + QGEMM
-    path, exactly: int8 weights q with zero point 0 become q - 1 with zero point -1 (the
-    dequantized weights are bit-identical).
-
-    ORT runs a QLinearConv whose weight zero points are all 0 on its "ConvSym" kernels
-    (AVX512-VNNI here), any other on im2col + MLAS QGEMM, which has AMX-INT8 kernels. Per
-    node, INT8 window, 1 thread (profile): the 3x3 convs with K = 576 and 1152 took 224 ->
-    122 us and 224 -> 108 us, the K = 288 conv 259 -> 232 us, but the stem (K = 48) 90 ->
-    160 us; so only convs with K >= `min_k`. Returns the rewritten weight names.
-    """
-    from onnx import numpy_helper
-
-    g = model.graph
-    inits = {t.name: t for t in g.initializer}
-    consumers: dict[str, list] = {}
-    for n in g.node:
-        for i in n.input:
-            consumers.setdefault(i, []).append(n)
-    done = []
-    for dq in g.node:
-        if dq.op_type != "DequantizeLinear" or len(dq.input) < 3 or dq.input[0] not in inits \
-                or dq.input[2] not in inits:
-            continue
-        users = consumers.get(dq.output[0], [])
-        if not users or any(u.op_type != "Conv" or u.input[1] != dq.output[0] for u in users):
-            continue
-        q = numpy_helper.to_array(inits[dq.input[0]])
-        zp = numpy_helper.to_array(inits[dq.input[2]])
-        if q.dtype != np.int8 or q.ndim != 4 or zp.any() or q.min() < -127 or \
-                int(np.prod(q.shape[1:])) < min_k or len(consumers[dq.input[2]]) != 1:
-            continue
-        inits[dq.input[0]].CopyFrom(numpy_helper.from_array((q - 1).astype(np.int8),
-                                                            dq.input[0]))
-        inits[dq.input[2]].CopyFrom(numpy_helper.from_array(np.full_like(zp, -1),
-                                                            dq.input[2]))
-        done.append(dq.input[0])
-    return done
-
-
-def uint8_input_dq(model) -> int:
-    """Feed the stem's DequantizeLinear from the raw uint8 input (scale 1, zero point 0).
-
-    Static quantization leaves `uint8 -> Cast(float) -> QuantizeLinear -> DequantizeLinear`
-    in front of the stem: a float cast and a float quantize of every pixel. Since the pixel
-    values *are* uint8 with scale 1, the DequantizeLinear can read the (transposed/reshaped)
-    uint8 tensor directly; ORT then fuses DQ+Conv+Q into a QLinearConv on the input.
-    Returns how many such chains were rewritten.
-    """
-    import onnx
-    from onnx import TensorProto, numpy_helper
-
-    g = model.graph
-    producer = {o: n for n in g.node for o in n.output}
-    consumers: dict[str, list] = {}
-    for n in g.node:
-        for i in n.input:
-            consumers.setdefault(i, []).append(n)
-    elem = {vi.name: vi.type.tensor_type.elem_type for vi in
-            list(g.input) + list(g.value_info) + list(g.output)}
-    inits = {t.name for t in g.initializer}
-    rewritten, drop = 0, []
-    for q in list(g.node):
-        if q.op_type != "QuantizeLinear":
-            continue
-        cast = producer.get(q.input[0])
-        if cast is None or cast.op_type != "Cast" or elem.get(cast.input[0]) != TensorProto.UINT8:
-            continue
-        if len(consumers.get(cast.output[0], [])) != 1:
-            continue  # the float pixels are used elsewhere too: leave the graph alone
-        dqs = consumers.get(q.output[0], [])
-        if not dqs or any(d.op_type != "DequantizeLinear" for d in dqs):
-            continue
-        scale, zp = f"{q.output[0]}_u8_scale", f"{q.output[0]}_u8_zero_point"
-        if scale not in inits:
-            g.initializer.append(numpy_helper.from_array(np.array(1.0, np.float32), scale))
-            g.initializer.append(numpy_helper.from_array(np.array(0, np.uint8), zp))
-            inits |= {scale, zp}
-        for d in dqs:
-            d.input[0], d.input[1] = cast.input[0], scale
-            if len(d.input) > 2:
-                d.input[2] = zp
-            else:
-                d.input.append(zp)
-            for a in list(d.attribute):
-                if a.name == "axis":
-                    d.attribute.remove(a)
-        drop += [q, cast]
-        rewritten += 1
-    for n in drop:
-        g.node.remove(n)
-    onnx.checker.check_model(model)
-    return rewritten
 
 
 # ---- what ORT actually runs ---------------------------------------------------------------
@@ -417,7 +264,7 @@ def check_optimized_graph(path: Path, optimized_path: Path, threads: int = 2) ->
     optimized_path.parent.mkdir(parents=True, exist_ok=True)
     make_session(path, threads=threads, optimized_model_path=optimized_path)
     opt = onnx.load(str(optimized_path))
-    producer = {o: n for n in opt.graph.node for o in n.output}
+    producer = GraphIndex(opt.graph).producer
     counts = node_counts(opt)
     base = Counter(n.op_type for n in opt.graph.node)
     warnings, generic, float_ops = [], [], []
