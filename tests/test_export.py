@@ -513,7 +513,7 @@ def test_short_prior_matches_the_model(standstill):
     import torch
 
     from edgetraj.config import Config
-    from edgetraj.export.pipeline import _short_prior_
+    from edgetraj.export.torch_wrappers import short_prior_ as _short_prior_
     from edgetraj.train.model import TemporalHead
 
     cfg = Config()
