@@ -101,14 +101,10 @@ class TrainConfig:
     # rest first. Validation is weighted in every epoch, so selection compares like with like.
     stop_weight_from_epoch: int = 1
     # Loss weight of the offsets at which the prediction lies further from the ego than the
-    # truth (it runs on past where the ego gets to), relative to 1 for those short of it.
-    # The MSE predicts the mean of the futures a window allows; at speed with a pedestrian
-    # on a zebra ahead some 1 in 8 such approaches end in a stop within the horizon, and the
-    # mean of them runs on: a missed stop. Weighted w > 1 the loss is an expectile one: the
-    # prediction is shortened where the futures spread. Measured (Level 2, six drives,
-    # docs/results.md): every path is shortened, not only those with a pedestrian ahead (the
-    # network cannot tell those that stop), ADE 0.58 m at w=10 against the prior's 0.34 m, and
-    # the missed stops fall only from 24 % to 23 %. Kept for experiments; 1 = the plain MSE.
+    # truth (it runs on past where the ego gets to), relative to 1 for those short of it:
+    # w > 1 makes the loss an expectile one, shortening the prediction where the futures
+    # spread (the MSE's mean of them runs on past a stop). It did not pay off (docs/results.md,
+    # "A cautious loss: weighting the overshoot"); kept for experiments; 1 = the plain MSE.
     overshoot_weight: float = 1.0
     # How the loss scales what the network learns (the target, or the correction to the
     # prior): "per_output" divides each of the 2H coordinates by its own std over the training

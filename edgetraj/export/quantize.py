@@ -1,23 +1,20 @@
 """INT8 post-training quantization of the exported models, and the check that it pays off.
 
-The recipe (measured before any code was written; see docs/export.md):
+The recipe (`quantize_model`; each choice and what it measured: docs/export.md, "The INT8
+recipe"):
 - `quant_pre_process` first: without it the LSTM weights are not constants and extra Q/DQ
   nodes appear;
 - static QDQ for the convs, calibrated on real frames of the training split (random
   tensors give misleading ranges);
-- the fully connected layers: `fc="dynamic"` (default) as DynamicQuantizeMatMul (int8
-  weights, input range per call; static 8-bit FC activations cost +1.7 % ADE on Level 2),
-  `fc="static"` as QGemm. See FC_CHOICES. The trajectory layer stays FP32;
-- U8 activations with (per-channel) S8 weights: MLAS's fast U8S8 kernels. S8 activations
-  need `session.qdqisint8allowed=1` and ran 6-12x slower. `reduce_range` (7-bit weights)
-  only where the CPU lacks VNNI: without it U8S8 uses vpmaddubsw, whose 16-bit
-  intermediate sums can saturate;
-- the model input is the uint8 frame itself: the float Cast + QuantizeLinear that static
-  quantization puts in front of the stem conv is replaced by a DequantizeLinear of the raw
-  uint8 pixels (scale 1, zero point 0: exact), so ORT fuses the stem into a QLinearConv fed
-  by the input tensor directly and nothing float runs before it;
+- the fully connected layers dynamic (`fc="dynamic"`, the default: int8 weights, input
+  range per call) or static QDQ (`fc="static"`); the trajectory layer stays FP32;
+- U8 activations with (per-channel) S8 weights: MLAS's fast U8S8 kernels; `reduce_range`
+  (7-bit weights) only where the CPU lacks VNNI, whose absence lets U8S8's 16-bit
+  intermediate sums saturate;
+- the model input is the uint8 frame itself (`onnx_passes.uint8_input_dq`): nothing float
+  runs before the stem's QLinearConv;
 - the LSTM: static QDQ never quantizes it; `lstm="dynamic"` (default) makes it a
-  DynamicQuantizeLSTM (int8 weights), `lstm="fp32"` keeps it float. See LSTM_CHOICES.
+  DynamicQuantizeLSTM (int8 weights), `lstm="fp32"` keeps it float.
 
 `check_optimized_graph` loads the quantized model the way the runtime does (graph
 optimisation ALL) with `optimized_model_filepath` and reports what ORT actually runs: every
@@ -50,19 +47,18 @@ CALIBRATIONS = ("minmax", "entropy", "percentile")
 # Relu and Flatten too: a quantized Relu right after a conv/gemm is removed and its range
 # becomes the conv's output range (no DQ -> Q requantize left between them).
 OP_TYPES = ["Conv", "Gemm", "MatMul", "Relu", "Flatten"]
+# Each choice's recipe, as export.json records it ("why"); what it measured: docs/export.md.
 LSTM_CHOICES = {
-    "dynamic": "DynamicQuantizeLSTM (int8 weights, activations quantized per call): static QDQ "
-               "cannot quantize an LSTM; the LSTM holds ~20 % of the parameters, so this takes "
-               "the window file from ~0.40x to ~0.26x of FP32 (goal <= 0.3x) and the temporal "
-               "head from ~1.05x to ~0.83x of FP32 time, for no measurable ADE change "
-               "(+0.03 % either way on a Level-1 test split); the accuracy gate guards it",
-    "fp32": "kept FP32 (standard ONNX LSTM, no contrib op): ~1-2 % of the window's MACs, the "
-            "recurrent state stays exact; costs file size (window ~0.40x of FP32)",
+    "dynamic": "DynamicQuantizeLSTM: int8 weights, activations quantized per call (static QDQ "
+               "cannot quantize an LSTM); size, speed and accuracy as measured: "
+               "docs/export.md, 'The INT8 recipe'",
+    "fp32": "kept FP32 (standard ONNX LSTM, no contrib op): the recurrent state stays exact, "
+            "the file is larger; docs/export.md, 'The INT8 recipe'",
 }
 FC_CHOICES = {
-    "dynamic": "fully connected layers as DynamicQuantizeMatMul (int8 weights, input range "
-               "measured per call): with static 8-bit activations the encoder's two FC layers "
-               "cost +1.7 % test ADE on Level 2, dynamically quantized +0.2-0.3 %",
+    "dynamic": "fully connected layers as DynamicQuantizeMatMul: int8 weights, input range "
+               "measured per call (static 8-bit FC activations cost accuracy where measured: "
+               "docs/export.md, 'The INT8 recipe')",
     "static": "fully connected layers static QDQ (QGemm, calibrated ranges)",
 }
 # CPU flags that decide the int8 recipe (recorded in export.json).
@@ -110,13 +106,13 @@ def choose_types(cpu: dict, gemm_convs: bool = False) -> dict:
                     "im2col + QGEMM path (weight zero point -1, exact; see "
                     "onnx_passes.gemm_path_convs)")
     elif gemm_convs:
-        gemm_why = "asked for, but no AMX-INT8: every conv on ORT's symmetric-weight VNNI kernel"
+        gemm_why = "asked for, but no AMX-INT8: every conv on ORT's symmetric-weight conv kernel"
     else:
-        gemm_why = ("not asked for (the default): every conv on ORT's symmetric-weight VNNI "
-                    "kernel; the AMX-INT8 QGEMM path is faster on one thread but slower with "
-                    "2 threads and spinning off, the deployed setting (docs/export.md)")
+        gemm_why = ("not asked for (the default): every conv on ORT's symmetric-weight conv "
+                    "kernel; when the AMX-INT8 QGEMM path pays: docs/export.md, 'Conv kernels'")
     return {"activation_type": "uint8", "weight_type": "int8", "reduce_range": reduce_range,
-            "why": why + "; U8 activations because S8 activations were 6-12x slower in ORT",
+            "why": why + "; U8 activations with S8 weights: ORT's fast U8S8 kernels "
+                   "(docs/export.md, 'The INT8 recipe')",
             "gemm_convs": gemm_convs and amx, "gemm_convs_why": gemm_why}
 
 
