@@ -30,54 +30,113 @@ def _test_windows(run):
     return model, cfg, ds, ds.split("test")
 
 
-def test_all_files_and_report(exported_dir):
-    r = json.loads((exported_dir / "export.json").read_text())
-    for m in MODELS:
+def _report(exported_dir) -> dict:
+    return json.loads((exported_dir / "export.json").read_text())
+
+
+def test_every_file_is_written_and_recorded(exported_dir):
+    """Each model file is there, and export.json's entry is that file: its size, its
+    SHA-256, its kind and precision."""
+    import hashlib
+
+    r = _report(exported_dir)
+    assert r["status"] == "ok" and r["failure"] is None
+    names = [f"{m}.{p}.onnx" for m in MODELS for p in ("fp32", "int8")]
+    assert sorted(r["files"]) == sorted(names)
+    assert sorted(p.name for p in exported_dir.iterdir()) == sorted(names + ["export.json"])
+    for m, kind in zip(MODELS, ("window", "encoder", "temporal", "step"), strict=True):
         for p in ("fp32", "int8"):
-            assert (exported_dir / f"{m}.{p}.onnx").is_file()
-            assert r["files"][f"{m}.{p}.onnx"]["bytes"] == (exported_dir / f"{m}.{p}.onnx").stat().st_size
-    assert r["status"] == "ok" and r["accuracy"]["passed"]
-    assert r["opset"] >= 13 and r["versions"]["onnxruntime"]
-    assert r["quantization"]["activation_type"] == "uint8"
-    assert r["quantization"]["weight_type"] == "int8"
+            path, entry = exported_dir / f"{m}.{p}.onnx", r["files"][f"{m}.{p}.onnx"]
+            assert entry["bytes"] == path.stat().st_size
+            assert entry["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+            assert (entry["kind"], entry["precision"]) == (kind, p)
+
+
+def test_report_records_versions_opset_and_the_recipe(exported_dir):
+    import onnx
+    import onnxruntime
+
+    import edgetraj
+
+    r = _report(exported_dir)
+    model = onnx.load(str(exported_dir / "model.fp32.onnx"))
+    assert r["opset"] == next(o.version for o in model.opset_import if o.domain in ("", "ai.onnx"))
+    assert r["versions"]["onnxruntime"] == onnxruntime.__version__
+    assert r["versions"]["edgetraj"] == r["edgetraj_version"] == edgetraj.__version__
+    q = r["quantization"]
+    assert (q["activation_type"], q["weight_type"]) == ("uint8", "int8")
     assert set(r["cpu"]["flags"]) <= set(open("/proc/cpuinfo").read().split())
-    assert r["quantization"]["lstm"]["precision"] == "int8-dynamic"  # the default
-    assert r["quantization"]["fc"]["precision"] == "int8-dynamic"  # the default
-    opt = r["optimized_graph"]["encoder.int8.onnx"]["nodes"]
-    assert opt["com.microsoft.DynamicQuantizeMatMul"] == 2 and "Gemm" not in opt
+    assert q["lstm"]["precision"] == "int8-dynamic" and q["fc"]["precision"] == "int8-dynamic"
+    assert q["calib_samples"] == 16 and q["calib_split"] == "train"
+    # the reasons state the recipe and point to the docs, not figures measured elsewhere
+    for why in (q["why"], q["lstm"]["why"], q["fc"]["why"]):
+        assert "docs/export.md" in why and "Level" not in why and "%" not in why
+
+
+def test_lstm_and_fc_layers_are_dynamic_int8(exported_dir, trained_run):
+    """--lstm dynamic / --fc dynamic (the defaults): every LSTM layer a DynamicQuantizeLSTM;
+    in ORT's optimized INT8 graphs no float matmul is left but the trajectory layer."""
+    from edgetraj.train.loop import load_run
+
+    _, cfg, _ = load_run(trained_run)
+    r = _report(exported_dir)
     for m in ("model", "temporal"):
-        assert r["files"][f"{m}.int8.onnx"]["nodes"]["com.microsoft.DynamicQuantizeLSTM"] == 2
-        assert "LSTM" not in r["files"][f"{m}.int8.onnx"]["nodes"]
-    assert r["quantization"]["calib_samples"] == 16
-    assert len(r["quantization"]["calib_data_sha256"]) == 64
-    # every conv of the int8 models is a fused int8 kernel in ORT's optimized graph
-    for m in ("model", "encoder"):
-        og = r["optimized_graph"][f"{m}.int8.onnx"]
-        assert og["all_convs_int8"] and og["float_convs"] == 0 and og["int8_convs"] == 5
-        assert og["generic_int8_ops"] == []
-    assert r["files"]["model.int8.onnx"]["nodes"].get("QuantizeLinear", 0) > 0
+        nodes = r["files"][f"{m}.int8.onnx"]["nodes"]
+        assert nodes["com.microsoft.DynamicQuantizeLSTM"] == cfg.model.lstm_layers
+        assert "LSTM" not in nodes
+    og = r["optimized_graph"]
+    assert og["encoder.int8.onnx"]["float_compute_ops"] == []  # both FC layers int8
+    for m in ("model", "temporal", "step"):  # the step's LSTM cells are int8 too
+        (only,) = og[f"{m}.int8.onnx"]["float_compute_ops"]
+        assert "head" in only and "lstm_cells" not in only, only
+
+
+def test_every_conv_runs_as_an_int8_kernel(exported_dir):
+    """What ORT runs (graph optimisation ALL): every conv of the FP32 file is a fused int8
+    conv in the INT8 file, none is left on a generic float kernel, and the stem reads the
+    uint8 frame (no float Cast of the pixels)."""
+    r = _report(exported_dir)
+    og = r["optimized_graph"]
+    for m in ("model", "encoder", "step"):
+        convs = r["files"][f"{m}.fp32.onnx"]["nodes"]["Conv"]
+        info = og[f"{m}.int8.onnx"]
+        assert info["int8_convs"] == convs and info["float_convs"] == 0
+        assert info["all_convs_int8"] and info["generic_int8_ops"] == []
     assert "QuantizeLinear" not in r["files"]["model.fp32.onnx"]["nodes"]
-    # no float cast or quantize of the input pixels: the stem reads the uint8 frame
-    assert "Cast" not in r["optimized_graph"]["encoder.int8.onnx"]["nodes"]
-    assert "Cast" in r["optimized_graph"]["encoder.fp32.onnx"]["nodes"]
-    # parity on real frames
+    assert "Cast" not in og["encoder.int8.onnx"]["nodes"]
+    assert "Cast" in og["encoder.fp32.onnx"]["nodes"]
+    assert r["warnings"] == []
+
+
+def test_parity_and_accuracy_are_recorded(exported_dir, trained_run):
+    _, _, _, w = _test_windows(trained_run)
+    r = _report(exported_dir)
     p = r["parity"]
     assert p["torch_vs_fp32_batch1_max_abs_m"] < 1e-4
     assert p["torch_vs_fp32_batch3_max_abs_m"] < 1e-4
     assert p["streaming_vs_window_fp32_max_abs_m"] < 1e-5
     assert p["step_vs_window_fp32_max_abs_m"] < 1e-5
-    assert 0 < p["int8_vs_fp32_max_abs_m"] < 0.5
-    # the step model: one session, no ONNX LSTM (its cells are Gemms, dynamic int8 like the
-    # LSTM), every conv int8; its INT8 accuracy is checked like the others
-    og = r["optimized_graph"]["step.int8.onnx"]
-    assert og["all_convs_int8"] and og["generic_int8_ops"] == []
-    assert "LSTM" not in r["files"]["step.fp32.onnx"]["nodes"]
-    assert og["nodes"]["com.microsoft.DynamicQuantizeMatMul"] == 2 + 2 + 2  # enc, cells, head
-    # the AMX-INT8 conv rewrite is opt-in: by default every conv keeps zero point 0 weights
-    assert r["quantization"]["gemm_path_convs"]["applied"] is False
+    assert 0 < p["int8_vs_fp32_mean_abs_m"] <= p["int8_vs_fp32_max_abs_m"] < 0.5
+    acc = r["accuracy"]
+    assert acc["windows"] == len(w) and acc["passed"]
+    for k in ("fp32", "int8", "int8_streaming", "int8_step"):
+        assert acc[k]["windows"] == len(w) and acc[k]["ade_m"] > 0
+    assert acc["ade_increase_rel"] == pytest.approx(
+        (acc["int8"]["ade_m"] - acc["fp32"]["ade_m"]) / acc["fp32"]["ade_m"])
+    assert r["size_ratio_int8_fp32"] == pytest.approx(
+        (exported_dir / "model.int8.onnx").stat().st_size /
+        (exported_dir / "model.fp32.onnx").stat().st_size)
+
+
+def test_step_model_has_no_onnx_lstm_and_default_convs_keep_zero_points(exported_dir):
+    """The step's cells are Gemms (no ONNX LSTM); the AMX-INT8 conv rewrite is opt-in, so
+    by default every conv weight keeps zero point 0."""
     import onnx
     from onnx import numpy_helper
 
+    r = _report(exported_dir)
+    assert "LSTM" not in r["files"]["step.fp32.onnx"]["nodes"]
+    assert r["quantization"]["gemm_path_convs"]["applied"] is False
     for m in ("model", "step"):
         g = onnx.load(str(exported_dir / f"{m}.int8.onnx")).graph
         inits = {t.name: numpy_helper.to_array(t) for t in g.initializer}
@@ -85,7 +144,6 @@ def test_all_files_and_report(exported_dir):
         zps = [inits[n.input[2]] for n in g.node if n.op_type == "DequantizeLinear"
                and n.output[0] in conv_w]
         assert len(zps) == 5 and all(not z.any() for z in zps)
-    assert r["accuracy"]["int8_step"]["windows"] == r["accuracy"]["windows"]
 
 
 def test_fp32_matches_torch_at_batch_1_and_3(exported_dir, trained_run):
@@ -154,48 +212,70 @@ def test_step_model_equals_window_fp32_on_a_stream(exported_dir, trained_run):
     assert np.abs(y - ref).max() < 0.05
 
 
-def test_metadata(exported_dir, trained_run):
-    from edgetraj.runtime.onnx_metadata import read_metadata
+def test_every_file_carries_its_model_spec(exported_dir, trained_run):
+    """Each file's ModelSpec: the run's values, and the I/O names and sizes of the graph
+    ORT loads (the contract the runtime relies on)."""
+    import edgetraj
+    from edgetraj.runtime.model_spec import ModelSpec
     from edgetraj.train.loop import load_run
+    from edgetraj.train.model import RGB_MEAN
 
     _, cfg, _ = load_run(trained_run)
     for m, kind in zip(MODELS, ("window", "encoder", "temporal", "step"), strict=True):
         for p in ("fp32", "int8"):
-            meta = read_metadata(exported_dir / f"{m}.{p}.onnx")
-            assert meta["edgetraj.kind"] == kind and meta["edgetraj.precision"] == p
-            assert meta["edgetraj.n_past"] == cfg.data.n_past == 3
-            assert meta["edgetraj.horizon"] == 3
-            assert meta["edgetraj.image_width"] == 64 and meta["edgetraj.image_height"] == 48
-            assert meta["edgetraj.offsets_s"] == pytest.approx([0.5, 1.0, 1.5])
-            assert meta["edgetraj.dt"] == 0.5
-            assert meta["edgetraj.odometry"] is False
-            assert meta["edgetraj.config"] == json.loads(json.dumps(cfg.to_dict()))
-            assert meta["edgetraj.normalisation"]["input_scale"] == "1/255"
-            assert len(meta["edgetraj.normalisation"]["mean"]) == 3
-            assert meta["edgetraj.units"].startswith("metres")
-            assert meta["edgetraj.version"]
-            if kind != "window":
-                assert meta["edgetraj.feature_size"] == cfg.model.enc_fc2
-    assert read_metadata(exported_dir / "model.int8.onnx")["edgetraj.input_layout"] == \
+            path = exported_dir / f"{m}.{p}.onnx"
+            spec = ModelSpec.from_path(path)
+            assert (spec.kind, spec.precision) == (kind, p)
+            assert (spec.n_past, spec.horizon, spec.dt) == (3, 3, 0.5)
+            assert (spec.image_width, spec.image_height) == (64, 48)
+            assert spec.offsets_s == pytest.approx((0.5, 1.0, 1.5))
+            assert spec.odometry is False and spec.camera_ahead_m == 0.0
+            assert spec.config == json.loads(json.dumps(cfg.to_dict()))
+            assert spec.normalisation["mean"] == list(RGB_MEAN)
+            assert spec.normalisation["input_scale"] == "1/255"
+            assert spec.version == edgetraj.__version__ and spec.units.startswith("metres")
+            assert spec.feature_size == (None if kind == "window" else cfg.model.enc_fc2)
+            sess = _session(path)
+            assert [i.name for i in sess.get_inputs()] == spec.inputs
+            assert [o.name for o in sess.get_outputs()] == spec.outputs
+            for i in sess.get_inputs():
+                want = spec.input_shapes[i.name]
+                assert [d if isinstance(d, int) else "batch" for d in i.shape] == list(want)
+    step = ModelSpec.from_path(exported_dir / "step.int8.onnx")
+    assert step.state_shape == (cfg.model.lstm_layers, 2, cfg.model.lstm_hidden)
+    assert ModelSpec.from_path(exported_dir / "model.int8.onnx").input_layout == \
         "NTHWC uint8 RGB"
 
 
-def test_read_metadata_is_torch_free(exported_dir):
-    code = ("import sys; from edgetraj.runtime.onnx_metadata import read_metadata; "
-            f"m = read_metadata({str(exported_dir / 'model.int8.onnx')!r}); "
-            "assert m['edgetraj.n_past'] == 3; assert 'torch' not in sys.modules")
+def test_read_metadata_alias_gives_the_typed_keys(exported_dir, trained_run):
+    from edgetraj.runtime.onnx_metadata import read_metadata
+    from edgetraj.train.loop import load_run
+
+    _, cfg, _ = load_run(trained_run)
+    meta = read_metadata(exported_dir / "temporal.int8.onnx")
+    assert meta["edgetraj.kind"] == "temporal" and meta["edgetraj.n_past"] == 3
+    assert meta["edgetraj.offsets_s"] == [0.5, 1.0, 1.5] and meta["edgetraj.dt"] == 0.5
+    assert meta["edgetraj.odometry"] is False
+    assert meta["edgetraj.feature_size"] == cfg.model.enc_fc2
+    assert meta["edgetraj.config"] == json.loads(json.dumps(cfg.to_dict()))
+
+
+def test_model_spec_is_torch_free(exported_dir):
+    code = ("import sys; from edgetraj.runtime.model_spec import ModelSpec; "
+            f"s = ModelSpec.from_path({str(exported_dir / 'model.int8.onnx')!r}); "
+            "assert s.n_past == 3; assert 'torch' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-def test_read_metadata_errors(tmp_path):
-    from edgetraj.runtime.onnx_metadata import read_metadata
+def test_model_spec_file_errors(tmp_path):
+    from edgetraj.runtime.model_spec import ModelSpec
 
-    with pytest.raises(EdgetrajError, match="not found"):
-        read_metadata(tmp_path / "nope.onnx")
+    with pytest.raises(EdgetrajError, match="nope.onnx: model file not found"):
+        ModelSpec.from_path(tmp_path / "nope.onnx")
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"\x00garbage" * 10)
-    with pytest.raises(EdgetrajError, match="bad.onnx"):
-        read_metadata(bad)
+    with pytest.raises(EdgetrajError, match="bad.onnx: not a readable ONNX file"):
+        ModelSpec.from_path(bad)
 
 
 def _cli(*args):
@@ -206,7 +286,13 @@ def _cli(*args):
     return CliRunner().invoke(cli, list(args))
 
 
-def test_gate_fails_keeps_files_and_exits_1(trained_run, tmp_path):
+def test_gate_fails_keeps_files_and_exits_1(trained_run, tmp_path, monkeypatch):
+    from edgetraj.export import quantize
+
+    # a CPU with AMX-INT8: --gemm-convs must reach the recipe and be applied
+    amx = {"model_name": "test", "machine": "x86_64", "flags": ["avx2", "avx512_vnni",
+                                                                  "amx_int8"], "all_flags": ""}
+    monkeypatch.setattr(quantize, "cpu_info", lambda: amx)
     out = tmp_path / "exp"
     res = _cli("export", "--run", str(trained_run), "--out", str(out), "--int8",
                "--no-streaming", "--calib-samples", "8", "--max-ade-increase", "-1",
@@ -219,10 +305,9 @@ def test_gate_fails_keeps_files_and_exits_1(trained_run, tmp_path):
     r = json.loads((out / "export.json").read_text())
     assert r["status"] == "failed" and not r["accuracy"]["passed"]
     assert r["accuracy"]["max_ade_increase_rel"] == -1
-    from edgetraj.export import quantize  # --gemm-convs reaches the recipe (where AMX is)
-
-    want = quantize.choose_types(quantize.cpu_info(), gemm_convs=True)["gemm_convs"]
-    assert r["quantization"]["gemm_path_convs"]["applied"] is want
+    assert r["cpu"]["flags"] == amx["flags"]
+    assert r["quantization"]["gemm_path_convs"]["applied"] is True
+    assert r["quantization"]["reduce_range"] is False  # VNNI: full 8-bit weights
     assert r["accuracy"]["int8"]["ade_m"] > 0 and r["accuracy"]["fp32"]["ade_m"] > 0
     assert (out / "model.int8.onnx").is_file() and (out / "model.fp32.onnx").is_file()
     assert not (out / "encoder.fp32.onnx").exists()
@@ -302,7 +387,14 @@ def test_odometry_models_take_a_second_input(synthetic_recording, tmp_path):
     assert "com.microsoft.DynamicQuantizeMatMul" not in r["files"]["step.int8.onnx"]["nodes"]
     assert r["quantization"]["lstm"]["precision"] == "fp32"
     assert r["files"]["temporal.int8.onnx"]["nodes"]["LSTM"] == 2
-    assert r["optimized_graph"]["encoder.int8.onnx"]["nodes"]["com.microsoft.QGemm"] == 2
+    # --fc static, --lstm fp32: nothing is quantized dynamically; the encoder's FC layers
+    # run as int8 kernels, the step's LSTM cells stay float (like the LSTM)
+    for name in ("model.int8.onnx", "encoder.int8.onnx", "step.int8.onnx"):
+        assert "DynamicQuantizeLinear" not in r["files"][name]["nodes"], name
+    assert r["optimized_graph"]["encoder.int8.onnx"]["float_compute_ops"] == []
+    cells = [op for op in r["optimized_graph"]["step.int8.onnx"]["float_compute_ops"]
+             if "lstm_cells" in op]
+    assert len(cells) == 2  # tiny_config: 2 LSTM layers
     for name in ("model.int8.onnx", "temporal.fp32.onnx"):
         s = _session(out / name)
         assert [i.name for i in s.get_inputs()][1] == "odometry"
@@ -430,7 +522,7 @@ def test_types_follow_cpu_flags_and_reduce_range_applies(exported_dir, trained_r
     assert max_int8_weight(out) == 127
 
 
-def test_same_run_same_bytes(trained_run, tmp_path):
+def test_same_run_same_bytes(trained_run, exported_dir, tmp_path):
     from edgetraj.export.pipeline import export_run
 
     a = export_run(trained_run, tmp_path / "a", int8=True, streaming=False, calib_samples=4)
@@ -438,16 +530,22 @@ def test_same_run_same_bytes(trained_run, tmp_path):
     assert {k: v["sha256"] for k, v in a["files"].items()} == \
         {k: v["sha256"] for k, v in b["files"].items()}
     assert a["quantization"]["calib_data_sha256"] == b["quantization"]["calib_data_sha256"]
+    # the hash is of the calibration data: 16 windows (exported_dir) are other data than 4
+    assert a["quantization"]["calib_data_sha256"] != \
+        _report(exported_dir)["quantization"]["calib_data_sha256"]
+    # the FP32 window model does not depend on calibration: the same file either way
+    assert a["files"]["model.fp32.onnx"]["sha256"] == \
+        _report(exported_dir)["files"]["model.fp32.onnx"]["sha256"]
 
 
 def test_gemm_path_conv_rewrite_is_exact(tmp_path):
-    """quantize.gemm_path_convs: int8 weights q (zero point 0) -> q - 1 with zero point -1
+    """onnx_passes.gemm_path_convs: int8 weights q (zero point 0) -> q - 1 with zero point -1
     dequantizes to the same weights, so ORT gives the same output on its other conv path;
     small convs (K < min_k) and weights that use -128 are left alone."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
-    from edgetraj.export.quantize import gemm_path_convs
+    from edgetraj.export.onnx_passes import gemm_path_convs
 
     rng = np.random.default_rng(0)
 
@@ -502,7 +600,7 @@ def test_budget_counts_the_step_model_as_one_streaming_frame(exported_dir):
 
 @pytest.mark.parametrize("standstill", [0.0, 0.5])
 def test_short_prior_matches_the_model(standstill):
-    """export._short_prior_ rewrites TemporalHead.output (CTRV prior + standstill switch) in
+    """torch_wrappers.short_prior_ rewrites TemporalHead.output (CTRV prior + standstill switch) in
     fewer ops: the model's values on a grid of speeds and yaw rates, straight driving
     (w = 0), tiny and small rates (the model's series branch) included. Checked against the
     model evaluated in float64: in float32 the model's (1 - cos a) / a loses digits just

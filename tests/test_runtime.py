@@ -34,13 +34,13 @@ def _save(graph, path: Path, kind: str, cfg: dict, feature_size: int = 3, meta: 
     import onnx
     from onnx import helper
 
-    from edgetraj.runtime.onnx_metadata import build_metadata, set_metadata
+    from edgetraj.runtime.model_spec import ModelSpec
 
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     if meta:
-        set_metadata(model, build_metadata(cfg, kind, "fp32", feature_size, "test",
-                                           [0.5] * 3, [0.25] * 3))
+        ModelSpec.for_export(cfg, kind, "fp32", feature_size, "test", [0.5] * 3,
+                             [0.25] * 3).write_to(model)
     onnx.checker.check_model(model)
     onnx.save(model, str(path))
     return path
@@ -76,11 +76,12 @@ def _odometry_tail(nodes, inputs, n: int, odometry: bool, out="trajectory", src=
     ]
 
 
-def make_window_model(path: Path, n=N, odometry=False, meta=True, cfg=None) -> Path:
+def make_window_model(path: Path, n=N, odometry=False, meta=True, cfg=None,
+                      input_name="frames") -> Path:
     from onnx import TensorProto, helper
 
-    inputs = [helper.make_tensor_value_info("frames", TensorProto.UINT8, ["B", n, H, W, 3])]
-    nodes = [helper.make_node("Cast", ["frames"], ["f"], to=TensorProto.FLOAT),
+    inputs = [helper.make_tensor_value_info(input_name, TensorProto.UINT8, ["B", n, H, W, 3])]
+    nodes = [helper.make_node("Cast", [input_name], ["f"], to=TensorProto.FLOAT),
              helper.make_node("ReduceMean", ["f"], ["means"], axes=[2, 3], keepdims=0)]
     _pick_rb_flatten(nodes, "means", n, n)
     _odometry_tail(nodes, inputs, n, odometry)
@@ -256,6 +257,100 @@ def test_model_without_metadata_or_mismatched(handmade, tmp_path):
         Predictor(junk)
 
 
+# -- the model contract (ModelSpec) ------------------------------------------------------
+
+
+def _spec_props(kind="window", **cfg) -> dict:
+    from edgetraj.runtime.model_spec import ModelSpec
+
+    return ModelSpec.for_export(_config(**cfg), kind, "fp32", 3, "test", [0.5] * 3,
+                                [0.25] * 3).to_props()
+
+
+def test_model_spec_round_trip_and_older_files():
+    from edgetraj.runtime.model_spec import ModelSpec
+
+    spec = ModelSpec.for_export(_config(odometry=True), "temporal", "int8", 3, "1.2.3",
+                                [0.5] * 3, [0.25] * 3, camera_ahead_m=8.0)
+    props = spec.to_props()
+    assert props["edgetraj.offsets_s"] == "[0.5, 1.0, 1.5]"
+    assert props["edgetraj.odometry"] == "true" and props["edgetraj.camera_ahead_m"] == "8.0"
+    assert props["edgetraj.feature_size"] == "3" and props["edgetraj.precision"] == "int8"
+    back = ModelSpec.from_props(props, "t.onnx")
+    assert back == spec and back.to_props() == props
+    assert back.inputs == ["features", "odometry"] and back.outputs == ["trajectory"]
+    assert back.input_shapes == {"features": ("batch", N, 3), "odometry": ("batch", N, 2)}
+    # a file exported before camera_ahead_m existed: the paper's camera
+    old = {k: v for k, v in props.items() if k != "edgetraj.camera_ahead_m"}
+    assert ModelSpec.from_props(old).camera_ahead_m == 0.0
+    # a newer export's extra key is kept, not refused; a window file has no feature size
+    newer = ModelSpec.from_props(props | {"edgetraj.colour": "rgb", "other": "x"})
+    assert newer.extra == {"edgetraj.colour": "rgb"}
+    assert newer.to_props()["edgetraj.colour"] == "rgb"
+    assert "edgetraj.feature_size" not in _spec_props("window")
+
+
+def test_model_spec_refuses_bad_metadata_in_one_line():
+    from edgetraj.runtime.model_spec import ModelSpec
+
+    props = _spec_props()
+    with pytest.raises(EdgetrajError, match=r"^m.onnx: metadata edgetraj.n_past: cannot parse "
+                                            r"'three'$"):
+        ModelSpec.from_props(props | {"edgetraj.n_past": "three"}, "m.onnx")
+    with pytest.raises(EdgetrajError, match="m.onnx: metadata lacks edgetraj.horizon"):
+        ModelSpec.from_props({k: v for k, v in props.items() if k != "edgetraj.horizon"},
+                             "m.onnx")
+    with pytest.raises(EdgetrajError, match="m.onnx: edgetraj.kind is 'tflite', not one of"):
+        ModelSpec.from_props(props | {"edgetraj.kind": "tflite"}, "m.onnx")
+    with pytest.raises(EdgetrajError, match="m.onnx: no edgetraj metadata"):
+        ModelSpec.from_props({"producer": "someone"}, "m.onnx")
+    with pytest.raises(EdgetrajError, match="offsets_s has 2 entries, horizon is 3"):
+        ModelSpec.from_props(props | {"edgetraj.offsets_s": "[0.5, 1.0]"}, "m.onnx")
+
+
+def test_model_spec_of_a_step_model():
+    """A step model's contract: its state from the run's config, [previous, new] odometry
+    with the cca prior."""
+    from edgetraj.runtime.model_spec import ModelSpec
+
+    cfg = _config(odometry=True)
+    cfg["model"] |= {"lstm_layers": 2, "lstm_hidden": 8, "prior": "cca"}
+    spec = ModelSpec.for_export(cfg, "step", "int8", 3, "t", [0.5] * 3, [0.25] * 3)
+    assert spec.inputs == ["frame", "state_h", "state_c", "odometry"]
+    assert spec.outputs == ["trajectory", "state_h_out", "state_c_out"]
+    assert spec.state_shape == (2, N - 1, 8)
+    assert spec.input_shapes["odometry"] == (1, 2, 2) and spec.step_odometry_frames == 2
+    cfg["model"]["prior"] = "ctrv"
+    ctrv = ModelSpec.for_export(cfg, "step", "int8", 3, "t", [0.5] * 3, [0.25] * 3)
+    assert ctrv.input_shapes["odometry"] == (1, 2)
+
+
+def test_model_spec_from_session(handmade):
+    from edgetraj.runtime.model_spec import ModelSpec
+    from edgetraj.runtime.session import make_session
+
+    spec = ModelSpec.from_session(make_session(handmade["window"]), "w.onnx")
+    assert (spec.kind, spec.n_past, spec.image_width, spec.source) == ("window", N, W, "w.onnx")
+    plain = make_session(handmade["no_meta"])
+    assert ModelSpec.from_session(plain, missing_ok=True) is None  # a foreign file: bench
+    with pytest.raises(EdgetrajError, match="plain.onnx: no edgetraj metadata"):
+        ModelSpec.from_session(plain, "plain.onnx")
+
+
+def test_a_graph_that_disagrees_with_its_spec_is_refused(tmp_path):
+    from edgetraj.runtime.predictor import Predictor
+
+    renamed = make_window_model(tmp_path / "renamed.onnx", input_name="images")
+    with pytest.raises(EdgetrajError, match=r"renamed.onnx: graph inputs \['images'\] do not "
+                                            r"match the metadata \(expected \['frames'\]\)"):
+        Predictor(renamed)
+    longer = make_window_model(tmp_path / "longer.onnx", n=4, cfg=_config(n=N, horizon=N))
+    with pytest.raises(EdgetrajError, match=r"longer.onnx: input 'frames' has shape \['B', 4, "
+                                            r"48, 64, 3\], the metadata says \(batch, 3, 48, "
+                                            r"64, 3\)"):
+        Predictor(longer)
+
+
 # -- the real exported models ---------------------------------------------------------------
 
 
@@ -403,7 +498,7 @@ def test_runtime_modules_do_not_import_torch(tmp_path):
     code = """
         import sys
         import edgetraj, edgetraj.runtime.predictor, edgetraj.runtime.session
-        import edgetraj.runtime.onnx_metadata, edgetraj.data.frames, edgetraj.data.camera, edgetraj.eval.viz
+        import edgetraj.runtime.model_spec, edgetraj.runtime.onnx_metadata, edgetraj.data.frames, edgetraj.data.camera, edgetraj.eval.viz
         import edgetraj.runtime.overlay, edgetraj.runtime.predict, edgetraj.data.windows, edgetraj.eval.metrics
         assert "torch" not in sys.modules
     """
