@@ -638,3 +638,21 @@ def test_short_prior_matches_the_model(standstill):
     torch.testing.assert_close(got.double(), exact, atol=2e-5, rtol=1e-6)
     torch.testing.assert_close(want, got, atol=2e-3, rtol=0)  # the model's own float32 error
     assert not torch.equal(short.output(hidden, odo * 1.1), got)  # it does read the odometry
+
+
+def test_histogram_calibration_reads_equal_batches():
+    """ORT's entropy and percentile calibrators stack the batches: 4 calibration windows of
+    3 frames give the encoder 12 frames, which must come as equal batches (8 + 4 crashed
+    them); MinMax keeps batches of 8."""
+    from edgetraj.export.quantize import _reader
+
+    def sizes(reader) -> list[int]:
+        out = []
+        while (b := reader.get_next()) is not None:
+            out.append(len(b["frame"]))
+        return out
+
+    frames = {"frame": np.zeros((12, 2), np.uint8)}
+    assert sizes(_reader(frames, "entropy")) == sizes(_reader(frames, "percentile")) == [6, 6]
+    assert sizes(_reader(frames, "minmax")) == [8, 4]
+    assert sizes(_reader({"frame": np.zeros((640, 1))}, "entropy")) == [8] * 80

@@ -140,6 +140,17 @@ class ArrayReader:
         self.pos = 0
 
 
+def _reader(inputs, calibration: str, batch: int = 8) -> ArrayReader:
+    """The calibration reader. ORT's histogram calibrators (entropy, percentile) stack the
+    batches and fail on a shorter last one, so for them the batch is the largest size up
+    to `batch` that divides the inputs evenly (MinMax keeps `batch`: its ranges do not
+    depend on the batching)."""
+    n = len(inputs) if isinstance(inputs, list) else len(next(iter(inputs.values())))
+    if calibration != "minmax":
+        batch = max(b for b in range(1, batch + 1) if n % b == 0)
+    return ArrayReader(inputs, batch)
+
+
 def _method(calibration: str):
     from onnxruntime.quantization import CalibrationMethod
 
@@ -183,7 +194,7 @@ def quantize_model(fp32_path: Path, out_path: Path, inputs: dict[str, np.ndarray
         if calibration == "entropy":
             cache = _entropy_ranges(pre, inputs, work / f"{fp32_path.stem}.entropy.json")
         quantize_static(
-            str(pre), str(qdq), ArrayReader(inputs), quant_format=QuantFormat.QDQ,
+            str(pre), str(qdq), _reader(inputs, calibration), quant_format=QuantFormat.QDQ,
             nodes_to_exclude=exclude,
             op_types_to_quantize=OP_TYPES, per_channel=per_channel, reduce_range=reduce_range,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
@@ -223,7 +234,7 @@ def _entropy_ranges(pre: Path, inputs: dict[str, np.ndarray], cache: Path) -> Pa
         pre, OP_TYPES, augmented_model_path=str(cache.with_suffix(".augmented.onnx")),
         calibrate_method=CalibrationMethod.Entropy,
         extra_options={"symmetric": False, "num_bins": 2048, "num_quantized_bins": 128})
-    calibrator.collect_data(ArrayReader(inputs))
+    calibrator.collect_data(_reader(inputs, "entropy"))
     save_tensors_data(calibrator.compute_data(), cache)
     return cache
 
