@@ -93,7 +93,8 @@ class Artefact:
     # temporal head, whose row covers the pair)
     trajectories: Callable[[Sessions, Feeds], np.ndarray] | None = None
     accuracy_key: str | None = None   # its INT8 entry in export.json "accuracy"
-    announce: str | None = None       # progress line before it is quantized
+    announce: str | None = None       # progress line before it is quantized ({windows} and
+    #                                   {calibration} are filled in)
     streaming: bool = True            # written only with --streaming
     dynamic_batch: bool = True
     backend: OnnxBackend = field(default=ONNX)
