@@ -15,6 +15,7 @@ import io
 import json
 import math
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -121,12 +122,76 @@ def epoch_lr(cfg: Config, epoch: int) -> float:
     return lo + 0.5 * (t.lr - lo) * (1 + math.cos(math.pi * (epoch - 1) / (t.epochs - 1)))
 
 
+@dataclass
+class _Progress:
+    """Where a run stands between epochs (what state.json and metrics.csv keep)."""
+
+    start_epoch: int = 1
+    best_val: float = float("inf")
+    best_epoch: int = 0
+    stale: int = 0  # epochs since the best one
+    rows: list = field(default_factory=list)  # metrics.csv rows so far
+
+
 def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
           progress: bool = True, log=print, mine=()) -> dict:
     """Train a model on the recordings' train split; returns the run summary (run.json).
     `mine`: more recordings, of which only the zebra-approach windows are trained on
     (edgetraj.data.dataset.zebra_approach)."""
     out = Path(out)
+    cfg = _run_config(out, cfg, resume, log)
+    set_determinism(cfg.train.seed, cfg.train.threads)
+    ds = load_dataset(data_paths, cfg.data, progress=progress, mine=mine)
+    tr, va = ds.split("train"), ds.split("val")
+    if len(tr) < 2 or len(va) < 1:
+        raise EdgetrajError(f"too few windows to train: {len(tr)} train, {len(va)} val "
+                            "(record more frames or lower data.n_past/horizon)")
+    model = build_model(cfg)
+    _normalise_targets(model, tr, cfg)
+    opt = make_optimizer(model, cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.json")
+    state = _resume_state(out, model, opt, log) if resume else _Progress()
+    run = {
+        "edgetraj_version": __version__, "torch_version": torch.__version__,
+        "sources": ds.sources,
+        "windows": {"train": len(tr), "val": len(va), "test": len(ds.split("test"))},
+        "parameters": count_parameters(model),
+    }
+    rng = np.random.default_rng(cfg.train.seed)
+    for _ in range(state.start_epoch - 1):  # keep the shuffle stream identical across a resume
+        _epoch_batches(tr, cfg, rng)
+    # per-window loss weights (all 1 unless train.stop_weight says otherwise)
+    weights = _stop_weights(tr, cfg.train.stop_weight).astype(np.float32)
+    val_weights = _stop_weights(va, cfg.train.stop_weight)
+    bar, epochs = _epoch_range(state.start_epoch, cfg.train.epochs, progress)
+    for epoch in epochs:
+        t0 = time.perf_counter()
+        lr = epoch_lr(cfg, epoch)
+        train_loss = _train_epoch(model, opt, ds, tr, cfg, epoch, lr, rng, weights)
+        val_loss, val_ade = _validate(model, ds, va, cfg.train.overshoot_weight, val_weights)
+        state.rows.append({
+            "epoch": epoch, "train_loss": f"{train_loss:.6f}", "val_loss": f"{val_loss:.6f}",
+            "val_ade_m": f"{val_ade:.4f}", "lr": f"{lr:.3g}",
+            "seconds": f"{time.perf_counter() - t0:.2f}"})
+        _end_epoch(out, model, opt, state, epoch,
+                   val_ade if cfg.train.select == "val_ade" else val_loss)
+        if bar is not None:
+            bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_loss:.3f}", ade=f"{val_ade:.2f}m")
+        else:
+            log(f"epoch {epoch}: train {train_loss:.4f}  val {val_loss:.4f}  val ADE {val_ade:.3f} m")
+        if state.stale >= cfg.train.patience:
+            log(f"early stop at epoch {epoch}: no val improvement for {state.stale} epochs")
+            break
+    run |= {"best_epoch": state.best_epoch, "selected_on": cfg.train.select,
+            "best_" + cfg.train.select: state.best_val,
+            "epochs_run": int(state.rows[-1]["epoch"]) if state.rows else 0}
+    write_json(out / "run.json", run)
+    return run
+
+
+def _run_config(out: Path, cfg: Config, resume: bool, log) -> Config:
+    """The config to train with: `cfg` into an empty folder, or the run's own on resume."""
     if out.exists() and any(out.iterdir()) and not resume:
         raise EdgetrajError(f"{out}: run folder is not empty (pass --resume to continue it, "
                             "or choose another --out)")
@@ -137,13 +202,11 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
         if saved.to_dict() != cfg.to_dict():
             cfg = saved  # a resumed run continues with the config it started with
             log(f"resuming with the run's own config ({out / 'config.json'})")
-    set_determinism(cfg.train.seed, cfg.train.threads)
-    ds = load_dataset(data_paths, cfg.data, progress=progress, mine=mine)
-    tr, va = ds.split("train"), ds.split("val")
-    if len(tr) < 2 or len(va) < 1:
-        raise EdgetrajError(f"too few windows to train: {len(tr)} train, {len(va)} val "
-                            "(record more frames or lower data.n_past/horizon)")
-    model = build_model(cfg)
+    return cfg
+
+
+def _normalise_targets(model: TrajectoryNet, tr: Windows, cfg: Config) -> None:
+    """Set the model's target mean and std from the train split's targets."""
     flat = tr.target.reshape(len(tr), -1)
     if cfg.model.prior != "none":  # normalise what the network learns: the correction
         with torch.no_grad():
@@ -153,117 +216,103 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
         std = np.full_like(std, np.sqrt(np.mean(std ** 2)))
     model.set_target_normalisation_(torch.from_numpy(flat.mean(0)),
                                     torch.from_numpy(np.maximum(std, 1e-2)))
-    opt = make_optimizer(model, cfg)
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.json")
 
-    start_epoch, best_val, best_epoch, stale, rows = 1, float("inf"), 0, 0, []
-    if resume:
-        st = json.loads((out / "state.json").read_text())
-        model.load_state_dict(load_file(str(out / "last.safetensors")))
-        _optimizer_from_tensors(opt, load_file(str(out / "optimizer.safetensors")), st["optimizer"])
-        start_epoch, best_val, best_epoch, stale = (st["epoch"] + 1, st["best_val"],
-                                                    st["best_epoch"], st["stale"])
-        rows = list(csv.DictReader(io.StringIO((out / "metrics.csv").read_text())))
-        log(f"resuming at epoch {start_epoch}")
 
-    run = {
-        "edgetraj_version": __version__, "torch_version": torch.__version__,
-        "sources": ds.sources,
-        "windows": {"train": len(tr), "val": len(va), "test": len(ds.split("test"))},
-        "parameters": count_parameters(model),
-    }
-    rng = np.random.default_rng(cfg.train.seed)
-    for _ in range(start_epoch - 1):  # keep the shuffle stream identical across a resume
-        _epoch_batches(tr, cfg, rng)
-    # per-window loss weights (all 1 unless train.stop_weight says otherwise)
-    weights = _stop_weights(tr, cfg.train.stop_weight).astype(np.float32)
-    val_weights = _stop_weights(va, cfg.train.stop_weight)
-    epochs = range(start_epoch, cfg.train.epochs + 1)
-    bar = None
-    if progress:
-        from tqdm import tqdm
+def _resume_state(out: Path, model: TrajectoryNet, opt, log) -> _Progress:
+    """Load the last epoch's weights and optimizer state; where the run stands."""
+    st = json.loads((out / "state.json").read_text())
+    model.load_state_dict(load_file(str(out / "last.safetensors")))
+    _optimizer_from_tensors(opt, load_file(str(out / "optimizer.safetensors")), st["optimizer"])
+    state = _Progress(st["epoch"] + 1, st["best_val"], st["best_epoch"], st["stale"],
+                      list(csv.DictReader(io.StringIO((out / "metrics.csv").read_text()))))
+    log(f"resuming at epoch {state.start_epoch}")
+    return state
 
-        bar = tqdm(epochs, desc="train", unit="epoch")
-        epochs = bar
-    for epoch in epochs:
-        t0 = time.perf_counter()
-        lr = epoch_lr(cfg, epoch)
-        for group in opt.param_groups:
-            group["lr"] = lr
-        model.train()
-        total, count = 0.0, 0
-        for idx in _epoch_batches(tr, cfg, rng):
-            if len(idx) < 2:
-                continue  # BatchNorm needs more than one sample
-            frames, index, odo, target = batch_tensors(ds, tr, idx, cfg.train.augment_shift_px,
-                                                       rng)
-            target_n = (target - model.target_mean) / model.target_std
-            out_n = model.forward_shared(frames, index, odo)
-            stop_weighted = (cfg.train.stop_weight != 1.0
-                             and epoch >= cfg.train.stop_weight_from_epoch)
-            if cfg.train.overshoot_weight == 1.0 and not stop_weighted:
-                # the plain MSE through torch's own kernel: the mean of the per-window means
-                # is the same number rounded differently, and a seed's run must stay the
-                # run it was before the per-window losses came in (docs/results.md numbers)
-                loss = torch.nn.functional.mse_loss(out_n, target_n)
-            else:
-                if cfg.train.overshoot_weight != 1.0:
-                    shape = (len(idx), -1, 2)
-                    per_window = window_losses(
-                        (out_n - target_n).reshape(shape),
-                        (out_n * model.target_std + model.target_mean).reshape(shape),
-                        target.reshape(shape), cfg.train.overshoot_weight)
-                else:
-                    per_window = ((out_n - target_n) ** 2).mean(dim=1)
-                if stop_weighted:  # the weighted mean of the per-window losses
-                    wb = torch.from_numpy(weights[idx])
-                    loss = (per_window * wb).sum() / wb.sum()
-                else:
-                    loss = per_window.mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += loss.item() * len(idx)
-            count += len(idx)
-        train_loss = total / max(count, 1)
-        val_pred = predict(model, ds, va)
-        std = model.target_std.numpy().reshape(-1, 2)
-        # the training objective on the val split (weighted alike, so that selection and
-        # early stopping judge what the training optimises)
-        val_err = window_losses((val_pred - va.target) / std, val_pred, va.target,
-                                cfg.train.overshoot_weight)
-        val_loss = float(np.sum(val_err * val_weights) / np.sum(val_weights))
-        val_ade = float(np.mean(np.linalg.norm(val_pred - va.target, axis=-1)))
-        row = {"epoch": epoch, "train_loss": f"{train_loss:.6f}", "val_loss": f"{val_loss:.6f}",
-               "val_ade_m": f"{val_ade:.4f}", "lr": f"{lr:.3g}",
-               "seconds": f"{time.perf_counter() - t0:.2f}"}
-        rows.append(row)
-        score = val_ade if cfg.train.select == "val_ade" else val_loss
-        if score < best_val - 1e-6:
-            best_val, best_epoch, stale = score, epoch, 0
-            _save_state_dict(model.state_dict(), out / "model.safetensors")
-        else:
-            stale += 1
-        _write_metrics(out / "metrics.csv", rows)
-        _save_state_dict(model.state_dict(), out / "last.safetensors")
-        tensors, meta = _optimizer_to_tensors(opt)
-        _save_state_dict(tensors, out / "optimizer.safetensors")
-        write_json(out / "state.json", {"epoch": epoch, "best_val": best_val,
-                                        "best_epoch": best_epoch, "stale": stale,
-                                        "optimizer": meta})
-        if bar is not None:
-            bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_loss:.3f}", ade=f"{val_ade:.2f}m")
-        else:
-            log(f"epoch {epoch}: train {train_loss:.4f}  val {val_loss:.4f}  val ADE {val_ade:.3f} m")
-        if stale >= cfg.train.patience:
-            log(f"early stop at epoch {epoch}: no val improvement for {stale} epochs")
-            break
-    run |= {"best_epoch": best_epoch, "selected_on": cfg.train.select,
-            "best_" + cfg.train.select: best_val,
-            "epochs_run": int(rows[-1]["epoch"]) if rows else 0}
-    write_json(out / "run.json", run)
-    return run
+
+def _epoch_range(start: int, epochs: int, progress: bool):
+    """(the tqdm bar or None, the epochs to run)."""
+    if not progress:
+        return None, range(start, epochs + 1)
+    from tqdm import tqdm
+
+    bar = tqdm(range(start, epochs + 1), desc="train", unit="epoch")
+    return bar, bar
+
+
+def _train_epoch(model: TrajectoryNet, opt, ds: Dataset, tr: Windows, cfg: Config, epoch: int,
+                 lr: float, rng: np.random.Generator, weights: np.ndarray) -> float:
+    """One pass over the train split at learning rate `lr`; the mean loss per window."""
+    for group in opt.param_groups:
+        group["lr"] = lr
+    stop_weighted = cfg.train.stop_weight != 1.0 and epoch >= cfg.train.stop_weight_from_epoch
+    model.train()
+    total, count = 0.0, 0
+    for idx in _epoch_batches(tr, cfg, rng):
+        if len(idx) < 2:
+            continue  # BatchNorm needs more than one sample
+        frames, index, odo, target = batch_tensors(ds, tr, idx, cfg.train.augment_shift_px, rng)
+        out_n = model.forward_shared(frames, index, odo)
+        loss = batch_loss(model, out_n, target, cfg.train.overshoot_weight,
+                          torch.from_numpy(weights[idx]) if stop_weighted else None)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        total += loss.item() * len(idx)
+        count += len(idx)
+    return total / max(count, 1)
+
+
+def batch_loss(model: TrajectoryNet, out_n, target, overshoot_weight: float = 1.0,
+               window_weights=None):
+    """The training loss of a batch: outputs `out_n` (normalised) against `target` (B, 2H,
+    metres), the offsets predicted past the truth weighted `overshoot_weight`, and the mean
+    over the windows weighted `window_weights` (B,) (None: alike)."""
+    target_n = (target - model.target_mean) / model.target_std
+    if overshoot_weight == 1.0 and window_weights is None:
+        # the plain MSE through torch's own kernel: the mean of the per-window means is the
+        # same number rounded differently, and a seed's run must stay the run it was before
+        # the per-window losses came in (docs/results.md numbers)
+        return torch.nn.functional.mse_loss(out_n, target_n)
+    if overshoot_weight != 1.0:
+        shape = (len(out_n), -1, 2)
+        per_window = window_losses(
+            (out_n - target_n).reshape(shape),
+            (out_n * model.target_std + model.target_mean).reshape(shape),
+            target.reshape(shape), overshoot_weight)
+    else:
+        per_window = ((out_n - target_n) ** 2).mean(dim=1)
+    if window_weights is None:
+        return per_window.mean()
+    return (per_window * window_weights).sum() / window_weights.sum()
+
+
+def _validate(model: TrajectoryNet, ds: Dataset, va: Windows, overshoot_weight: float,
+              val_weights: np.ndarray) -> tuple[float, float]:
+    """(val loss, val ADE in metres). The loss is the training objective on the val split,
+    weighted alike, so that selection and early stopping judge what the training optimises."""
+    val_pred = predict(model, ds, va)
+    std = model.target_std.numpy().reshape(-1, 2)
+    val_err = window_losses((val_pred - va.target) / std, val_pred, va.target, overshoot_weight)
+    val_loss = float(np.sum(val_err * val_weights) / np.sum(val_weights))
+    val_ade = float(np.mean(np.linalg.norm(val_pred - va.target, axis=-1)))
+    return val_loss, val_ade
+
+
+def _end_epoch(out: Path, model: TrajectoryNet, opt, state: _Progress, epoch: int,
+               score: float) -> None:
+    """Keep the best weights and write what a resume needs (metrics, last weights, state)."""
+    if score < state.best_val - 1e-6:
+        state.best_val, state.best_epoch, state.stale = score, epoch, 0
+        _save_state_dict(model.state_dict(), out / "model.safetensors")
+    else:
+        state.stale += 1
+    _write_metrics(out / "metrics.csv", state.rows)
+    _save_state_dict(model.state_dict(), out / "last.safetensors")
+    tensors, meta = _optimizer_to_tensors(opt)
+    _save_state_dict(tensors, out / "optimizer.safetensors")
+    write_json(out / "state.json", {"epoch": epoch, "best_val": state.best_val,
+                                    "best_epoch": state.best_epoch, "stale": state.stale,
+                                    "optimizer": meta})
 
 
 def window_losses(err_n, pred, target, overshoot_weight: float = 1.0):
