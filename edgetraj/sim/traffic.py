@@ -322,133 +322,191 @@ def _clear_gridlock(traci) -> int:
 
 
 def _simulate(traci, conn, cfg: TrafficConfig) -> None:
+    """Step SUMO from the ego's insertion for the recording's duration; send the recorded
+    frames in chunks of 20, then ("done", (the ego's 0.1 s trace, the run's counters))."""
     rng = np.random.default_rng(cfg.seed + 7919)
-    vtype_kind = dict(KIND)
-    if cfg.osm:
-        while traci.simulation.getTime() < cfg.warmup_s:
-            traci.simulationStep()
-        _insert_osm_ego(traci, cfg, rng)
-    deadline = cfg.warmup_s + 300.0
-    teleports = collisions = 0
-    while EGO_ID not in traci.vehicle.getIDList():
-        traci.simulationStep()
-        teleports += traci.simulation.getStartingTeleportNumber()
-        if traci.simulation.getTime() > deadline:
-            raise EdgetrajError("the ego could not be inserted (its start is blocked)")
+    counts = _Counts(teleports=_insert_ego(traci, cfg, rng))
     lanes = _LaneDirections(traci)
     crossings = _crossings(cfg.net_file)
     signals = _Signals(traci)
+    watch = _LaneWatch(lanes, cfg.bend_edges)
     ego_path = _EgoPath(traci.vehicle.getPosition(EGO_ID), traci.vehicle.getAngle(EGO_ID))
     n_steps = (cfg.frames - 1) * cfg.steps_per_frame + 1
     tr = {k: np.zeros(n_steps) for k in ("t", "x", "y", "heading", "s", "speed_sumo")}
     chunk: list[Frame] = []
-    prev_order: dict[str, list[str]] = {}
-    prev_lane: dict[str, tuple[str, int]] = {}
-    lane_changes = bend_lane_changes = removed = departed = 0
-    last_change: dict[str, float] = {}
-    bend_change_pos: list[tuple] = []
-    passes: list[dict] = []
     for k in range(n_steps):
-        if k:
-            traci.simulationStep()
-            teleports += traci.simulation.getStartingTeleportNumber()
-            collisions += traci.simulation.getCollidingVehiclesNumber()
-            departed += traci.simulation.getDepartedNumber()
-        try:
-            front = traci.vehicle.getPosition(EGO_ID)
-        except traci.TraCIException:
-            raise EdgetrajError(f"the ego left the simulation after {k * STEP_S:.1f} s "
-                                "(its route ended); the network must let it drive on") from None
-        if cfg.osm and k % 10 == 0:
-            _retarget_osm_ego(traci, cfg, rng)
-        if cfg.osm and k % 100 == 0:
-            removed += _clear_gridlock(traci)
-        cx, cy, heading, s = ego_path.update(front)
-        t = traci.simulation.getTime()
-        tr["t"][k], tr["x"][k], tr["y"][k], tr["heading"][k], tr["s"][k] = t, cx, cy, heading, s
-        tr["speed_sumo"][k] = v_ego = traci.vehicle.getSpeed(EGO_ID)
-        # A car cannot move sideways faster than its speed allows (SUMO's continuous lane
-        # change keeps a fixed lateral speed even while the car slows to a crawl): cap the
-        # ego's lateral speed at LAT_FACTOR x its speed, so its path and body stay aligned.
-        traci.vehicle.setMaxSpeedLat(EGO_ID, max(0.02, LAT_FACTOR * v_ego))
+        t, cx, cy, heading = _ego_step(traci, cfg, rng, k, ego_path, tr, counts)
         if k % cfg.steps_per_frame:
             continue
-        # ---- a recorded frame: read everything the camera and the tags need
-        vehicles, vids = [], []
-        lanes_now: dict[str, list[tuple[float, str, int]]] = {}
-        for vid in traci.vehicle.getIDList():
-            road = traci.vehicle.getRoadID(vid)
-            lane_idx = traci.vehicle.getLaneIndex(vid)
-            if road and not road.startswith(":"):
-                lanes_now.setdefault(road, []).append(
-                    (traci.vehicle.getLanePosition(vid), vid, lane_idx))
-                last = prev_lane.get(vid)
-                if last is not None and last[0] == road and last[1] != lane_idx:
-                    lane_changes += 1
-                    last_change[vid] = t
-                    pos = traci.vehicle.getLanePosition(vid)
-                    lane_id = traci.vehicle.getLaneID(vid)
-                    if road in cfg.bend_edges and lanes.curved(lane_id, pos):
-                        bend_lane_changes += 1
-                        bend_change_pos.append((vid, t, road, round(pos, 1)))
-                prev_lane[vid] = (road, lane_idx)
-            if vid == EGO_ID:
-                continue
-            fx, fy = traci.vehicle.getPosition(vid)
-            if math.hypot(fx - cx, fy - cy) > VIEW_RADIUS_M:
-                continue
-            length = traci.vehicle.getLength(vid)
-            h = lanes.heading(traci.vehicle.getLaneID(vid), traci.vehicle.getLanePosition(vid),
-                              math.radians(90.0 - traci.vehicle.getAngle(vid)))
-            kind = vtype_kind.get(traci.vehicle.getTypeID(vid), -1)
-            braking = 1.0 if traci.vehicle.getSignals(vid) & 8 else 0.0
-            vehicles.append((fx - 0.5 * length * math.cos(h), fy - 0.5 * length * math.sin(h), h,
-                             length, traci.vehicle.getWidth(vid), traci.vehicle.getHeight(vid),
-                             traci.vehicle.getSpeed(vid), braking, kind))
-            vids.append(vid)
-        for p in _passes(prev_order, lanes_now, t):
-            # did the passer change lanes for it (within the last 30 s)?
-            p["passer_changed_lane_s_ago"] = (round(t - last_change[p["passer"]], 1)
-                                              if p["passer"] in last_change else None)
-            passes.append(p)
-        prev_order = {road: [v for _, v, _ in sorted(vs)] for road, vs in lanes_now.items()}
-        prev_lane = {v: prev_lane[v] for road in lanes_now for _, v, _ in lanes_now[road]}
-        persons, pids = [], []
-        route = traci.vehicle.getRoute(EGO_ID)
-        idx = traci.vehicle.getRouteIndex(EGO_ID)
-        ego_next = set(route[max(idx, 0):idx + 3])  # the edge it is on and the next two
-        for pid in traci.person.getIDList():
-            px, py = traci.person.getPosition(pid)
-            if math.hypot(px - cx, py - cy) > VIEW_RADIUS_M:
-                continue
-            crossed = crossings.get(traci.person.getRoadID(pid))
-            on_path = 1.0 if crossed and not crossed.isdisjoint(ego_next) else 0.0
-            persons.append((px, py, math.radians(90.0 - traci.person.getAngle(pid)), on_path))
-            pids.append(pid)
+        vehicles, vids = _read_vehicles(traci, lanes, watch, cx, cy, t)
+        persons, pids = _read_persons(traci, crossings, cx, cy)
         leader = traci.vehicle.getLeader(EGO_ID, 60.0)
         gap = leader[1] if leader and leader[0] else math.inf
         chunk.append(Frame(
             step=k, time_s=t, ego=np.array([cx, cy, heading, tr["speed_sumo"][k]]),
-            leader_gap_m=float(gap),
-            vehicles=np.array(vehicles, dtype=np.float64).reshape(-1, 9), vehicle_ids=vids,
-            persons=np.array(persons, dtype=np.float64).reshape(-1, 4), person_ids=pids,
-            signals=signals.state_near(cx, cy)))
+            leader_gap_m=float(gap), vehicles=vehicles, vehicle_ids=vids, persons=persons,
+            person_ids=pids, signals=signals.state_near(cx, cy)))
         if len(chunk) >= 20:
             conn.send(("frames", chunk))
             chunk = []
     if chunk:
         conn.send(("frames", chunk))
+    passes = watch.passes
     summary = {
-        "teleports": int(teleports), "collisions": int(collisions),
-        "lane_changes": int(lane_changes), "lane_changes_on_bends": int(bend_lane_changes),
-        "bend_lane_change_events": bend_change_pos[:50],
-        "passes": len(passes), "removed_stuck_vehicles": int(removed),
+        "teleports": int(counts.teleports), "collisions": int(counts.collisions),
+        "lane_changes": int(watch.lane_changes), "lane_changes_on_bends": int(watch.bend_lane_changes),
+        "bend_lane_change_events": watch.bend_change_events[:50],
+        "passes": len(passes), "removed_stuck_vehicles": int(counts.removed),
         "ego_passes": sum(1 for p in passes if EGO_ID in (p["passer"], p["passed"])),
         "pass_events": passes[:200],
-        "vehicles_departed_while_recording": int(departed),
+        "vehicles_departed_while_recording": int(counts.departed),
         "end_time_s": float(traci.simulation.getTime()),
     }
     conn.send(("done", (tr, summary)))
+
+
+@dataclass
+class _Counts:
+    """What the run counts step by step (simulation.json's "traffic")."""
+
+    teleports: int = 0
+    collisions: int = 0
+    departed: int = 0  # vehicles departed while recording
+    removed: int = 0   # OSM: stuck vehicles taken out (_clear_gridlock)
+
+
+def _insert_ego(traci, cfg: TrafficConfig, rng) -> int:
+    """Step until the ego is in the simulation (OSM: warm up, then give it a route); the
+    teleports counted meanwhile."""
+    if cfg.osm:
+        while traci.simulation.getTime() < cfg.warmup_s:
+            traci.simulationStep()
+        _insert_osm_ego(traci, cfg, rng)
+    deadline = cfg.warmup_s + 300.0
+    teleports = 0
+    while EGO_ID not in traci.vehicle.getIDList():
+        traci.simulationStep()
+        teleports += traci.simulation.getStartingTeleportNumber()
+        if traci.simulation.getTime() > deadline:
+            raise EdgetrajError("the ego could not be inserted (its start is blocked)")
+    return teleports
+
+
+def _ego_step(traci, cfg: TrafficConfig, rng, k: int, ego_path: _EgoPath, tr: dict,
+              counts: _Counts) -> tuple[float, float, float, float]:
+    """Step k (0: the ego's insertion, not stepped again): advance SUMO, keep the ego on its
+    way (OSM) and write its pose and speed into the trace `tr` at k; (time, centre x, y,
+    heading)."""
+    if k:
+        traci.simulationStep()
+        counts.teleports += traci.simulation.getStartingTeleportNumber()
+        counts.collisions += traci.simulation.getCollidingVehiclesNumber()
+        counts.departed += traci.simulation.getDepartedNumber()
+    try:
+        front = traci.vehicle.getPosition(EGO_ID)
+    except traci.TraCIException:
+        raise EdgetrajError(f"the ego left the simulation after {k * STEP_S:.1f} s "
+                            "(its route ended); the network must let it drive on") from None
+    if cfg.osm and k % 10 == 0:
+        _retarget_osm_ego(traci, cfg, rng)
+    if cfg.osm and k % 100 == 0:
+        counts.removed += _clear_gridlock(traci)
+    cx, cy, heading, s = ego_path.update(front)
+    t = traci.simulation.getTime()
+    tr["t"][k], tr["x"][k], tr["y"][k], tr["heading"][k], tr["s"][k] = t, cx, cy, heading, s
+    tr["speed_sumo"][k] = v_ego = traci.vehicle.getSpeed(EGO_ID)
+    # A car cannot move sideways faster than its speed allows (SUMO's continuous lane
+    # change keeps a fixed lateral speed even while the car slows to a crawl): cap the
+    # ego's lateral speed at LAT_FACTOR x its speed, so its path and body stay aligned.
+    traci.vehicle.setMaxSpeedLat(EGO_ID, max(0.02, LAT_FACTOR * v_ego))
+    return t, cx, cy, heading
+
+
+class _LaneWatch:
+    """Lane changes and passes, from the vehicles' edges and lanes at each recorded frame."""
+
+    def __init__(self, lanes: _LaneDirections, bend_edges: tuple[str, ...]):
+        self.lanes, self.bend_edges = lanes, bend_edges
+        self.prev_order: dict[str, list[str]] = {}       # edge -> vehicle ids, back to front
+        self.prev_lane: dict[str, tuple[str, int]] = {}  # vehicle -> (edge, lane index)
+        self.last_change: dict[str, float] = {}          # vehicle -> time of its last change
+        self.lane_changes = self.bend_lane_changes = 0
+        self.bend_change_events: list[tuple] = []
+        self.passes: list[dict] = []
+
+    def seen(self, traci, vid: str, road: str, lane_idx: int, t: float) -> None:
+        """Vehicle `vid` is on lane `lane_idx` of normal edge `road` at time t."""
+        last = self.prev_lane.get(vid)
+        if last is not None and last[0] == road and last[1] != lane_idx:
+            self.lane_changes += 1
+            self.last_change[vid] = t
+            pos = traci.vehicle.getLanePosition(vid)
+            lane_id = traci.vehicle.getLaneID(vid)
+            if road in self.bend_edges and self.lanes.curved(lane_id, pos):
+                self.bend_lane_changes += 1
+                self.bend_change_events.append((vid, t, road, round(pos, 1)))
+        self.prev_lane[vid] = (road, lane_idx)
+
+    def end_frame(self, lanes_now: dict[str, list[tuple[float, str, int]]], t: float) -> None:
+        """The frame's vehicles per edge, (lane position, id, lane index): count the passes
+        since the last frame and remember where everyone is."""
+        for p in _passes(self.prev_order, lanes_now, t):
+            # did the passer change lanes for it (within the last 30 s)?
+            p["passer_changed_lane_s_ago"] = (round(t - self.last_change[p["passer"]], 1)
+                                              if p["passer"] in self.last_change else None)
+            self.passes.append(p)
+        self.prev_order = {road: [v for _, v, _ in sorted(vs)] for road, vs in lanes_now.items()}
+        self.prev_lane = {v: self.prev_lane[v] for road in lanes_now
+                          for _, v, _ in lanes_now[road]}
+
+
+def _read_vehicles(traci, lanes: _LaneDirections, watch: _LaneWatch, cx: float, cy: float,
+                   t: float) -> tuple[np.ndarray, list[str]]:
+    """The other vehicles within VIEW_RADIUS_M of the ego centre (cx, cy) as Frame.vehicles
+    rows, and their ids; every vehicle's lane goes to `watch`."""
+    vehicles, vids = [], []
+    lanes_now: dict[str, list[tuple[float, str, int]]] = {}
+    for vid in traci.vehicle.getIDList():
+        road = traci.vehicle.getRoadID(vid)
+        lane_idx = traci.vehicle.getLaneIndex(vid)
+        if road and not road.startswith(":"):
+            lanes_now.setdefault(road, []).append(
+                (traci.vehicle.getLanePosition(vid), vid, lane_idx))
+            watch.seen(traci, vid, road, lane_idx, t)
+        if vid == EGO_ID:
+            continue
+        fx, fy = traci.vehicle.getPosition(vid)
+        if math.hypot(fx - cx, fy - cy) > VIEW_RADIUS_M:
+            continue
+        length = traci.vehicle.getLength(vid)
+        h = lanes.heading(traci.vehicle.getLaneID(vid), traci.vehicle.getLanePosition(vid),
+                          math.radians(90.0 - traci.vehicle.getAngle(vid)))
+        kind = KIND.get(traci.vehicle.getTypeID(vid), -1)
+        braking = 1.0 if traci.vehicle.getSignals(vid) & 8 else 0.0
+        vehicles.append((fx - 0.5 * length * math.cos(h), fy - 0.5 * length * math.sin(h), h,
+                         length, traci.vehicle.getWidth(vid), traci.vehicle.getHeight(vid),
+                         traci.vehicle.getSpeed(vid), braking, kind))
+        vids.append(vid)
+    watch.end_frame(lanes_now, t)
+    return np.array(vehicles, dtype=np.float64).reshape(-1, 9), vids
+
+
+def _read_persons(traci, crossings: dict[str, frozenset[str]], cx: float,
+                  cy: float) -> tuple[np.ndarray, list[str]]:
+    """The people within VIEW_RADIUS_M of the ego as Frame.persons rows, and their ids."""
+    route = traci.vehicle.getRoute(EGO_ID)
+    idx = traci.vehicle.getRouteIndex(EGO_ID)
+    ego_next = set(route[max(idx, 0):idx + 3])  # the edge it is on and the next two
+    persons, pids = [], []
+    for pid in traci.person.getIDList():
+        px, py = traci.person.getPosition(pid)
+        if math.hypot(px - cx, py - cy) > VIEW_RADIUS_M:
+            continue
+        crossed = crossings.get(traci.person.getRoadID(pid))
+        on_path = 1.0 if crossed and not crossed.isdisjoint(ego_next) else 0.0
+        persons.append((px, py, math.radians(90.0 - traci.person.getAngle(pid)), on_path))
+        pids.append(pid)
+    return np.array(persons, dtype=np.float64).reshape(-1, 4), pids
 
 
 def _passes(prev_order: dict[str, list[str]], lanes_now: dict, t: float) -> list[dict]:
