@@ -40,7 +40,8 @@ def reference_table() -> Path:
     return REFERENCE_TABLE
 
 
-__all__ = ["write_synthetic_recording", "REFERENCE_TABLE", "TINY_OVERRIDES", "tiny_config"]
+__all__ = ["write_synthetic_recording", "REFERENCE_TABLE", "TINY_OVERRIDES", "tiny_config",
+           "train_tiny"]
 
 
 # A tiny but complete configuration: every stage runs for real, in seconds.
@@ -58,13 +59,20 @@ def tiny_config(*extra: str):
     return load_config(None, TINY_OVERRIDES + list(extra))
 
 
+def train_tiny(data, out: Path, *extra: str, **kwargs) -> dict:
+    """`train` on recording `data` (or a list of them) into `out` with the tiny config plus
+    `extra` overrides, quietly; `kwargs` go to train (resume, mine). Returns run.json."""
+    from edgetraj.train.loop import train
+
+    paths = list(data) if isinstance(data, list | tuple) else [data]
+    return train(paths, out, tiny_config(*extra), progress=False, log=lambda m: None, **kwargs)
+
+
 @pytest.fixture(scope="session")
 def trained_run(synthetic_recording, tmp_path_factory) -> Path:
     """A run folder trained for 3 epochs with the tiny config (read-only: copy to change)."""
-    from edgetraj.train.loop import train
-
     out = tmp_path_factory.mktemp("run") / "run"
-    train([synthetic_recording], out, tiny_config(), progress=False, log=lambda m: None)
+    train_tiny(synthetic_recording, out)
     return out
 
 

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 from click.testing import CliRunner
-from conftest import TINY_OVERRIDES, tiny_config, write_synthetic_recording
+from conftest import TINY_OVERRIDES, tiny_config, train_tiny, write_synthetic_recording
 
 from edgetraj.cli import cli
 from edgetraj.data.dataset import load_dataset, zebra_approach
@@ -77,12 +77,10 @@ def test_export_loads_a_mined_drive_as_mined(synthetic_recording, tmp_path):
     """Calibration and the INT8 check read the run's recordings again: a mined drive must
     come back as mined (zebra-approach windows only), not as a whole drive tested on."""
     from edgetraj.export.pipeline import _data_paths
-    from edgetraj.train.loop import train
 
     other = write_synthetic_recording(tmp_path / "other", n_frames=80, seed=1)
     run = tmp_path / "run"
-    meta = train([synthetic_recording], run, tiny_config("train.epochs=1"), progress=False,
-                 log=lambda m: None, mine=[other])
+    meta = train_tiny(synthetic_recording, run, "train.epochs=1", mine=[other])
     data, mined = _data_paths(run, meta, None)  # table paths, as run.json records them
     assert [p.parent.resolve() for p in data] == [synthetic_recording.resolve()]
     assert [p.resolve() for p in mined] == [other.resolve()]

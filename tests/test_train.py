@@ -4,16 +4,24 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
-from conftest import TINY_OVERRIDES, tiny_config
+from conftest import TINY_OVERRIDES, tiny_config, train_tiny
 
 from edgetraj.cli import cli
+from edgetraj.data.dataset import load_dataset
+from edgetraj.data.stops import stopping_windows
 from edgetraj.errors import EdgetrajError
-from edgetraj.train.loop import load_run, train
+from edgetraj.train.loop import batch_tensors, load_run
+from edgetraj.train.model import build_model
 
 
 def _metrics(run):
     return list(csv.DictReader((run / "metrics.csv").open()))
+
+
+def _without_seconds(rows):
+    return [{k: v for k, v in r.items() if k != "seconds"} for r in rows]
 
 
 def test_run_folder_has_everything_and_no_pickle(trained_run):
@@ -39,8 +47,7 @@ def simulated_recording(tmp_path_factory):
 
 def test_training_lowers_the_validation_loss(simulated_recording, tmp_path):
     run = tmp_path / "run"
-    train([simulated_recording], run, tiny_config("train.epochs=4", "train.lr=0.003"),
-          progress=False, log=lambda m: None)
+    train_tiny(simulated_recording, run, "train.epochs=4", "train.lr=0.003")
     rows = _metrics(run)
     tr = [float(r["train_loss"]) for r in rows]
     va = [float(r["val_loss"]) for r in rows]
@@ -51,28 +58,24 @@ def test_training_lowers_the_validation_loss(simulated_recording, tmp_path):
     assert best["best_epoch"] == 1 + int(np.argmin(va))
 
 
-def test_same_seed_same_metrics(synthetic_recording, tmp_path):
+def test_same_seed_same_weights_and_metrics(synthetic_recording, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for out in (a, b):
-        train([synthetic_recording], out, tiny_config("train.epochs=2"), progress=False,
-              log=lambda m: None)
-    va = [float(r["val_loss"]) for r in _metrics(a)]
-    vb = [float(r["val_loss"]) for r in _metrics(b)]
-    np.testing.assert_allclose(va, vb, rtol=1e-4)
+        train_tiny(synthetic_recording, out, "train.epochs=2")
+    assert (a / "model.safetensors").read_bytes() == (b / "model.safetensors").read_bytes()
+    assert _without_seconds(_metrics(a)) == _without_seconds(_metrics(b))
 
 
 def test_resume_continues_where_it_stopped(synthetic_recording, tmp_path):
     full, part = tmp_path / "full", tmp_path / "part"
-    train([synthetic_recording], full, tiny_config("train.epochs=3"), progress=False,
-          log=lambda m: None)
-    train([synthetic_recording], part, tiny_config("train.epochs=2"), progress=False,
-          log=lambda m: None)
-    # continue the 2-epoch run up to 3 epochs with the same stream of batches
+    train_tiny(synthetic_recording, full, "train.epochs=3")
+    train_tiny(synthetic_recording, part, "train.epochs=2")
+    # continue the 2-epoch run up to 3 epochs with the same stream of batches (not the
+    # same dropout masks: torch's generator restarts from the seed, hence the tolerance)
     cfg = json.loads((part / "config.json").read_text())
     cfg["train"]["epochs"] = 3
     (part / "config.json").write_text(json.dumps(cfg))
-    train([synthetic_recording], part, tiny_config("train.epochs=3"), resume=True,
-          progress=False, log=lambda m: None)
+    train_tiny(synthetic_recording, part, "train.epochs=3", resume=True)
     vf = [float(r["val_loss"]) for r in _metrics(full)]
     vp = [float(r["val_loss"]) for r in _metrics(part)]
     assert len(vp) == 3
@@ -81,7 +84,7 @@ def test_resume_continues_where_it_stopped(synthetic_recording, tmp_path):
 
 def test_refuses_to_overwrite_a_run(trained_run, synthetic_recording):
     with pytest.raises(EdgetrajError, match="not empty"):
-        train([synthetic_recording], trained_run, tiny_config(), progress=False)
+        train_tiny(synthetic_recording, trained_run)
 
 
 def test_incompatible_run_folder_is_one_line(trained_run, tmp_path):
@@ -141,21 +144,19 @@ def test_bad_image_names_file_and_row(recording_copy, tmp_path, damage):
     assert not (tmp_path / "run").exists() or not (tmp_path / "run" / "model.safetensors").exists()
 
 
-def test_bad_config_and_paths_exit_2(tmp_path, synthetic_recording):
-    runner = CliRunner()
-    r = runner.invoke(cli, ["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "r")])
-    assert r.exit_code == 2 and "no such file or folder" in r.output
-    r = runner.invoke(cli, ["train", "--data", str(synthetic_recording), "--out",
-                            str(tmp_path / "r"), "--set", "model.lstm_layers=many"])
-    assert r.exit_code == 2 and "model.lstm_layers" in r.output
-    bad = tmp_path / "c.toml"
-    bad.write_text("[model]\nwidth = 3\n")
-    r = runner.invoke(cli, ["train", "--data", str(synthetic_recording), "--out",
-                            str(tmp_path / "r"), "--config", str(bad)])
-    assert r.exit_code == 2 and "unknown field model.width" in r.output
-    r = runner.invoke(cli, ["evaluate", "--run", str(tmp_path / "none"), "--data",
-                            str(synthetic_recording)])
-    assert r.exit_code == 2 and "no such run folder" in r.output
+@pytest.mark.parametrize("args, message", [
+    (["train", "--data", "{tmp}/nope", "--out", "{tmp}/r"], "no such file or folder"),
+    (["train", "--data", "{rec}", "--out", "{tmp}/r", "--set", "model.lstm_layers=many"],
+     "model.lstm_layers"),
+    (["train", "--data", "{rec}", "--out", "{tmp}/r", "--config", "{tmp}/bad.toml"],
+     "unknown field model.width"),
+    (["evaluate", "--run", "{tmp}/none", "--data", "{rec}"], "no such run folder"),
+], ids=["missing-data", "bad-set", "bad-config-field", "missing-run"])
+def test_bad_config_and_paths_exit_2(tmp_path, synthetic_recording, args, message):
+    (tmp_path / "bad.toml").write_text("[model]\nwidth = 3\n")
+    r = CliRunner().invoke(cli, [a.format(tmp=tmp_path, rec=synthetic_recording) for a in args])
+    assert r.exit_code == 2 and message in r.output
+    assert len(r.output.strip().splitlines()) == 1, r.output
 
 
 def test_inspect_cli(reference_table, synthetic_recording, tmp_path):
@@ -175,11 +176,6 @@ def test_inspect_cli(reference_table, synthetic_recording, tmp_path):
 
 
 def test_shared_frames_forward_equals_plain_forward(trained_run, synthetic_recording):
-    import torch
-
-    from edgetraj.data.dataset import load_dataset
-    from edgetraj.train.loop import batch_tensors
-
     model, cfg, _ = load_run(trained_run)
     ds = load_dataset([synthetic_recording], cfg.data)
     w = ds.split("train")
@@ -204,12 +200,6 @@ def test_batch_order_covers_every_window_once():
 def test_kinematic_prior_is_constant_turn_rate_and_the_network_learns_a_correction():
     """model.prior = ctrv: with a zero correction the model outputs the CTRV extrapolation of
     the last odometry sample; straight driving (w ~ 0) is continuous with turning."""
-    import numpy as np
-    import torch
-    from conftest import tiny_config
-
-    from edgetraj.train.model import build_model
-
     cfg = tiny_config("model.odometry=true", "model.prior=ctrv")
     net = build_model(cfg).eval()
     v, w = 8.0, 0.3
@@ -243,12 +233,7 @@ def test_kinematic_prior_is_constant_turn_rate_and_the_network_learns_a_correcti
 def test_cca_prior_is_the_cca_baseline_and_stops_a_braking_car():
     """model.prior = cca: the same formula as the CCA-odo baseline (acceleration from the last
     two speeds, dt apart; no reversing), so a zero correction predicts the stop."""
-    import numpy as np
-    import torch
-    from conftest import tiny_config
-
     from edgetraj.eval.baselines import constant_curvature_acceleration_odometry
-    from edgetraj.train.model import build_model
 
     cfg = tiny_config("model.odometry=true", "model.prior=cca")
     net = build_model(cfg).eval()
@@ -267,21 +252,21 @@ def test_cca_prior_is_the_cca_baseline_and_stops_a_braking_car():
     np.testing.assert_allclose(stop[-1], [6.0 * 6.0 / 8.0, 0.0], atol=1e-5)  # v^2 / 2|a|
 
 
-def test_prior_needs_odometry():
-    import pytest
-    from conftest import tiny_config
-
-    from edgetraj.errors import EdgetrajError
-
-    with pytest.raises(EdgetrajError, match="needs model.odometry"):
-        tiny_config("model.prior=ctrv")
-    with pytest.raises(EdgetrajError, match="none, ctrv or cca"):
-        tiny_config("model.odometry=true", "model.prior=cv")
+@pytest.mark.parametrize("overrides, message", [
+    (["model.prior=ctrv"], "needs model.odometry"),
+    (["model.odometry=true", "model.prior=cv"], "none, ctrv or cca"),
+    (["model.standstill_speed=0.1"], "standstill_speed needs model.prior"),
+    (["train.stop_weight=0"], "stop_weight must be > 0"),
+    (["train.stop_weight_from_epoch=0"], "stop_weight_from_epoch must be >= 1"),
+    (["train.overshoot_weight=0"], "overshoot_weight must be > 0"),
+    (["train.target_norm=global"], "target_norm must be"),
+])
+def test_bad_settings_are_refused(overrides, message):
+    with pytest.raises(EdgetrajError, match=message):
+        tiny_config(*overrides)
 
 
 def test_cosine_schedule_falls_from_lr_to_a_hundredth():
-    from conftest import tiny_config
-
     from edgetraj.train.loop import epoch_lr
 
     cfg = tiny_config("train.lr_schedule=cosine", "train.epochs=5", "train.lr=0.01")
@@ -295,8 +280,6 @@ def test_cosine_schedule_falls_from_lr_to_a_hundredth():
 def test_coupled_weight_decay_shrinks_a_weight_without_gradient_at_full_lr(optimizer):
     """Why train.decoupled_weight_decay exists: with a zero loss gradient, Adam's L2 term is
     normalised to a step of ~lr per update; decoupled decay takes lr * wd * w."""
-    import torch
-
     from edgetraj.train.loop import make_optimizer
 
     def after_steps(decoupled: bool) -> float:
@@ -316,16 +299,8 @@ def test_coupled_weight_decay_shrinks_a_weight_without_gradient_at_full_lr(optim
 
 
 def test_select_on_val_ade_keeps_the_epoch_with_the_lowest_val_ade(synthetic_recording, tmp_path):
-    import json
-
-    import numpy as np
-    from conftest import tiny_config
-
-    from edgetraj.train.loop import train
-
     run = tmp_path / "run"
-    train([synthetic_recording], run, tiny_config("train.epochs=4", "train.select=val_ade"),
-          progress=False, log=lambda m: None)
+    train_tiny(synthetic_recording, run, "train.epochs=4", "train.select=val_ade")
     rows = _metrics(run)
     ade = [float(r["val_ade_m"]) for r in rows]
     best = json.loads((run / "run.json").read_text())
@@ -337,12 +312,6 @@ def test_select_on_val_ade_keeps_the_epoch_with_the_lowest_val_ade(synthetic_rec
 def test_standstill_gate_outputs_the_prior_below_the_speed_and_survives_the_fold():
     """model.standstill_speed: a standing car (last speed below it) gets exactly the prior
     (no motion) whatever the network says; a moving one gets prior + correction."""
-    import numpy as np
-    import torch
-    from conftest import tiny_config
-
-    from edgetraj.train.model import build_model
-
     cfg = tiny_config("model.odometry=true", "model.prior=ctrv", "model.standstill_speed=0.1")
     net = build_model(cfg).eval()
     h2 = 2 * cfg.data.horizon
@@ -361,95 +330,100 @@ def test_standstill_gate_outputs_the_prior_below_the_speed_and_survives_the_fold
         np.testing.assert_allclose(net(frames, odo).numpy(), before.numpy(), atol=1e-5)
 
 
-def test_standstill_gate_needs_the_prior():
-    import pytest
-    from conftest import tiny_config
+# Learning rate 0 and no dropout: training leaves the weights as they start, so the loss it
+# reports can be recomputed from the saved model; one batch holds the whole train split.
+FROZEN = ("train.lr=0", "model.fc_dropout=0", "model.lstm_dropout=0", "train.batch_size=1000")
 
-    from edgetraj.errors import EdgetrajError
 
-    with pytest.raises(EdgetrajError, match="standstill_speed needs model.prior"):
-        tiny_config("model.standstill_speed=0.1")
+def _frozen_errors(run, recording, split: str):
+    """What a FROZEN run's loss is made of on `split`, recomputed from its saved model in the
+    mode the run used there (train: BatchNorm on the batch; val: eval mode): the windows, the
+    squared normalised error per window and offset (N, H, 2), and whether the prediction lies
+    further from the ego than the truth (N, H)."""
+    model, cfg, _ = load_run(run)
+    ds = load_dataset([recording], cfg.data)
+    w = ds.split(split)
+    std = model.target_std.numpy().reshape(-1, 2)
+    mean = model.target_mean.numpy().reshape(-1, 2)
+    model.train(split == "train")
+    with torch.no_grad():
+        frames, index, odo, _ = batch_tensors(ds, w, np.arange(len(w)))
+        out_n = model.forward_shared(frames, index, odo).numpy().reshape(len(w), -1, 2)
+    pred = out_n * std + mean
+    past = (pred ** 2).sum(-1) > (w.target ** 2).sum(-1)
+    return w, ((pred - w.target) / std) ** 2, past
+
+
+def _window_weighted(sq, weights) -> float:
+    per_window = sq.mean((1, 2))
+    return float(np.sum(per_window * weights) / np.sum(weights))
+
+
+@pytest.fixture(scope="module")
+def plain_one_epoch(synthetic_recording, tmp_path_factory):
+    out = tmp_path_factory.mktemp("plain") / "run"
+    train_tiny(synthetic_recording, out, "train.epochs=1")
+    return out
+
+
+@pytest.mark.parametrize("setting", ["train.stop_weight=1", "train.overshoot_weight=1"])
+def test_a_weight_of_1_is_exactly_the_plain_mse_run(plain_one_epoch, synthetic_recording,
+                                                    tmp_path, setting):
+    """Weight 1 trains through torch's own MSE kernel, as before the weights came in: the
+    same bytes, so docs/results.md's seeds stay reproducible."""
+    train_tiny(synthetic_recording, tmp_path / "one", "train.epochs=1", setting)
+    assert (tmp_path / "one" / "model.safetensors").read_bytes() \
+        == (plain_one_epoch / "model.safetensors").read_bytes()
+    assert _without_seconds(_metrics(tmp_path / "one")) == _without_seconds(_metrics(plain_one_epoch))
 
 
 def test_stop_weight_weighs_the_stopping_windows(synthetic_recording, tmp_path):
-    """train.stop_weight: the stopping windows of the train split count more in the loss (the
-    synthetic drive has a stop); 1 is exactly the plain MSE run."""
-    from conftest import tiny_config
-
-    from edgetraj.config import DataConfig
-    from edgetraj.data.dataset import load_dataset
-    from edgetraj.data.stops import stopping_windows
-    from edgetraj.errors import EdgetrajError
-    from edgetraj.train.loop import train
-
-    tr = load_dataset([synthetic_recording], DataConfig(), with_frames=False).split("train")
-    assert 0 < stopping_windows(tr)[0].sum() < len(tr)  # something to weigh, not everything
-    runs = {}
-    for name, extra in (("plain", ()), ("one", ("train.stop_weight=1",)),
-                        ("heavy", ("train.stop_weight=20",))):
-        runs[name] = tmp_path / name
-        train([synthetic_recording], runs[name], tiny_config("train.epochs=1", *extra),
-              progress=False, log=lambda m: None)
-    loss = {k: float(_metrics(p)[0]["train_loss"]) for k, p in runs.items()}
-    assert loss["one"] == pytest.approx(loss["plain"], rel=1e-6)
-    assert abs(loss["heavy"] - loss["plain"]) > 1e-3 * loss["plain"]
-    with pytest.raises(EdgetrajError, match="stop_weight must be > 0"):
-        tiny_config("train.stop_weight=0")
+    """train.stop_weight: the loss is the mean over the train windows weighted stop_weight
+    where the ego stops within the horizon (data/stops.py) and 1 elsewhere."""
+    run = tmp_path / "run"
+    train_tiny(synthetic_recording, run, "train.epochs=1", "train.stop_weight=20", *FROZEN)
+    tr, sq, _ = _frozen_errors(run, synthetic_recording, "train")
+    stops = stopping_windows(tr)[0]
+    assert 0 < stops.sum() < len(tr)  # something to weigh, not everything
+    want = _window_weighted(sq, np.where(stops, 20.0, 1.0))
+    assert float(_metrics(run)[0]["train_loss"]) == pytest.approx(want, rel=1e-5)
+    # what the weight on no window or on the other windows would give is far from it
+    for wrong in (np.ones(len(tr)), np.where(stops, 1.0, 20.0)):
+        assert abs(_window_weighted(sq, wrong) - want) > 0.05 * want
 
 
 def test_stop_weight_from_epoch_trains_plain_until_then(synthetic_recording, tmp_path):
-    """train.stop_weight_from_epoch = 2: epoch 1 is the plain MSE run's epoch 1 exactly, epoch
-    2 weighs the stops (and differs from plain)."""
-    from conftest import tiny_config
-
-    from edgetraj.errors import EdgetrajError
-    from edgetraj.train.loop import train
-
-    rows = {}
-    for name, extra in (("plain", ()), ("late", ("train.stop_weight=20",
-                                                 "train.stop_weight_from_epoch=2"))):
-        run = tmp_path / name
-        train([synthetic_recording], run, tiny_config("train.epochs=2", *extra),
-              progress=False, log=lambda m: None)
-        rows[name] = _metrics(run)
-    first = [float(rows[k][0]["train_loss"]) for k in ("plain", "late")]
-    second = [float(rows[k][1]["train_loss"]) for k in ("plain", "late")]
-    assert first[1] == pytest.approx(first[0], rel=1e-6)
-    assert abs(second[1] - second[0]) > 1e-3 * second[0]
-    with pytest.raises(EdgetrajError, match="stop_weight_from_epoch must be >= 1"):
-        tiny_config("train.stop_weight_from_epoch=0")
+    """train.stop_weight_from_epoch = 2: epoch 1's loss is the plain mean, epoch 2's the
+    stop-weighted one."""
+    run = tmp_path / "run"
+    train_tiny(synthetic_recording, run, "train.epochs=2", "train.stop_weight=20",
+               "train.stop_weight_from_epoch=2", *FROZEN)
+    tr, sq, _ = _frozen_errors(run, synthetic_recording, "train")
+    plain = _window_weighted(sq, np.ones(len(tr)))
+    weighted = _window_weighted(sq, np.where(stopping_windows(tr)[0], 20.0, 1.0))
+    assert abs(weighted - plain) > 0.05 * plain
+    losses = [float(r["train_loss"]) for r in _metrics(run)]
+    assert losses == pytest.approx([plain, weighted], rel=1e-5)
 
 
 def test_shared_target_norm_scales_every_output_alike(synthetic_recording, tmp_path):
     """train.target_norm = shared: one std for all 2H outputs (the loss is the MSE in metres,
     scaled), the root of the mean of the per-output variances; per_output keeps one each."""
-    import numpy as np
-    from conftest import tiny_config
     from safetensors.numpy import load_file
-
-    from edgetraj.errors import EdgetrajError
-    from edgetraj.train.loop import train
 
     std = {}
     for norm in ("per_output", "shared"):
         run = tmp_path / norm
-        train([synthetic_recording], run, tiny_config("train.epochs=1", f"train.target_norm={norm}"),
-              progress=False, log=lambda m: None)
+        train_tiny(synthetic_recording, run, "train.epochs=1", f"train.target_norm={norm}")
         std[norm] = load_file(str(run / "model.safetensors"))["target_std"]
     per, shared = std["per_output"], std["shared"]
     assert per.std() > 0.1 * per.mean()  # the far offsets spread more than the near ones
     np.testing.assert_allclose(shared, np.sqrt(np.mean(per ** 2)), rtol=1e-5)
-    with pytest.raises(EdgetrajError, match="target_norm must be"):
-        tiny_config("train.target_norm=global")
 
 
-def test_overshoot_weight_makes_the_loss_an_expectile_one():
+def test_window_losses_weighs_the_offsets_past_the_truth():
     """window_losses: an offset predicted further from the ego than the truth costs
-    overshoot_weight times an equally large error short of it; numpy and torch agree; and
-    fitting one travel to futures of which 2 in 10 stop short gives the mean at weight 1 and
-    the expectile (short of the mean, toward the stops) at weight 9."""
-    import torch
-
+    overshoot_weight times an equally large error short of it; numpy and torch agree."""
     from edgetraj.train.loop import window_losses
 
     target = np.array([[[10.0, 0.0]], [[10.0, 0.0]]])
@@ -460,31 +434,43 @@ def test_overshoot_weight_makes_the_loss_an_expectile_one():
     as_torch = window_losses(*(torch.from_numpy(a) for a in (err, pred, target)), 4.0)
     assert as_torch.tolist() == [2.0, 0.5]
 
+
+# the expectile e solves 0.8 (20 - e) = w * 0.2 (e - 10); at w = 1 it is the mean
+@pytest.mark.parametrize("weight, expected", [(1.0, 18.0), (9.0, 34 / 2.6)])
+def test_overshoot_weight_makes_the_loss_an_expectile_one(weight, expected):
+    """Fitting one travel to futures of which 2 in 10 stop short gives the mean at weight 1
+    and the expectile (short of the mean, toward the stops) above it."""
+    from edgetraj.train.loop import window_losses
+
     truth = torch.tensor([[[20.0, 0.0]]] * 8 + [[[10.0, 0.0]]] * 2)  # 2 in 10 stop at 10 m
-    for weight, expected in ((1.0, 18.0), (9.0, 34 / 2.6)):
-        # the expectile e solves 0.8 (20 - e) = 9 * 0.2 (e - 10)
-        travel = torch.tensor(15.0, requires_grad=True)
-        opt = torch.optim.SGD([travel], lr=0.5)
-        for _ in range(300):
-            pred_t = torch.stack([travel, torch.tensor(0.0)]).expand(10, 1, 2)
-            loss = window_losses(pred_t - truth, pred_t, truth, weight).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        assert travel.item() == pytest.approx(expected, abs=1e-3)
+    travel = torch.tensor(15.0, requires_grad=True)
+    opt = torch.optim.SGD([travel], lr=0.5)
+    for _ in range(300):
+        pred_t = torch.stack([travel, torch.tensor(0.0)]).expand(10, 1, 2)
+        loss = window_losses(pred_t - truth, pred_t, truth, weight).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert travel.item() == pytest.approx(expected, abs=1e-3)
 
 
-def test_overshoot_weight_changes_training_and_1_is_the_plain_mse(synthetic_recording, tmp_path):
-    runs = {}
-    for name, extra in (("plain", ()), ("one", ("train.overshoot_weight=1",)),
-                        ("heavy", ("train.overshoot_weight=10",))):
-        runs[name] = tmp_path / name
-        train([synthetic_recording], runs[name], tiny_config("train.epochs=1", *extra),
-              progress=False, log=lambda m: None)
-    rows = {k: _metrics(p)[0] for k, p in runs.items()}
-    for col in ("train_loss", "val_loss"):
-        assert float(rows["one"][col]) == pytest.approx(float(rows["plain"][col]), rel=1e-6)
-        # the validation loss is weighted alike, so selection judges what training optimises
-        assert abs(float(rows["heavy"][col]) - float(rows["plain"][col])) > 1e-3 * float(rows["plain"][col])
-    with pytest.raises(EdgetrajError, match="overshoot_weight must be > 0"):
-        tiny_config("train.overshoot_weight=0")
+def test_overshoot_weight_weighs_the_offsets_predicted_past_the_truth(synthetic_recording,
+                                                                     tmp_path):
+    """train.overshoot_weight: training's loss is the squared error with the offsets
+    predicted past the truth weighted overshoot_weight, 1 elsewhere; validation's alike, so
+    selection judges what training optimises."""
+    run = tmp_path / "run"
+    train_tiny(synthetic_recording, run, "train.epochs=1", "train.overshoot_weight=10", *FROZEN)
+    row = _metrics(run)[0]
+    for split, column in (("train", "train_loss"), ("val", "val_loss")):
+        _, sq, past = _frozen_errors(run, synthetic_recording, split)
+        want = (sq * np.where(past, 10.0, 1.0)[..., None]).mean()
+        assert float(row[column]) == pytest.approx(want, rel=1e-5), split
+        # the weight on no offset, on all or on the short ones gives another number (on val
+        # every offset of this untrained model lies past the truth: "all" is right there)
+        for wrong in (np.zeros_like(past), np.ones_like(past), ~past):
+            if (wrong != past).any():
+                assert abs((sq * np.where(wrong, 10.0, 1.0)[..., None]).mean() - want) \
+                    > 0.05 * want, split
+        if split == "train":
+            assert 0 < past.mean() < 1  # offsets on both sides of the truth
