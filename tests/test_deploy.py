@@ -284,7 +284,14 @@ def test_core_install_runs_bench(core_venv, exported_dir):
     r = edgetraj(core_venv, "bench", exported_dir / "model.fp32.onnx",
                  exported_dir / "model.int8.onnx", "--warmup", "2", "--runs", "10", "--json")
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "model.int8" in r.stdout and json.loads(r.stdout)
+    res = json.loads(r.stdout)
+    models = res["models"]
+    assert [m["name"] for m in models] == ["model.fp32.onnx", "model.int8.onnx"]
+    assert [m["precision"] for m in models] == ["fp32", "int8"]
+    assert res["reference"] == "model.fp32.onnx" and models[0]["ratio_p50"] == 1.0
+    assert (res["settings"]["warmup"], res["settings"]["runs"]) == (2, 10)
+    for m in models:
+        assert m["runs"] == 10 and 0 < m["min_ms"] <= m["p50_ms"] <= m["max_ms"], m
 
 
 @pytest.mark.slow
