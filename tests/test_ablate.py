@@ -1,5 +1,6 @@
 import json
 
+import pytest
 from click.testing import CliRunner
 from conftest import TINY_OVERRIDES
 
@@ -16,9 +17,10 @@ def test_ablation_table_and_json(synthetic_recording, tmp_path):
     lv = res["levels"]["synthetic"]
     assert set(lv["variants"]) == {"1", "2"}
     v = lv["variants"]["2"]
-    assert v["seeds"] == 2 and v["ade_m"] > 0 and v["ade_m_std"] is not None
+    assert v["seeds"] == 2 and v["ade_m"] > 0
     seeds = [x["ade_m"] for x in v["per_seed"]]
     assert len(seeds) == 2 and abs(sum(seeds) / 2 - v["ade_m"]) < 1e-9
+    assert v["ade_m_std"] == pytest.approx(abs(seeds[0] - seeds[1]) / 2)  # over the seeds
     assert lv["variants"]["1"]["parameters"] < v["parameters"]  # one LSTM layer fewer
     assert set(lv["baselines"]) == {"constant_velocity", "constant_turn_rate", "constant_turn_rate_odometry",
                                  "constant_curvature_acceleration_odometry"}
@@ -39,8 +41,6 @@ def test_bad_depth_list():
 
 def test_ablation_int8_column(trained_run, synthetic_recording, tmp_path):
     """One variant, one seed, through export: INT8 metrics and the MAC count are filled in."""
-    from conftest import TINY_OVERRIDES
-
     from edgetraj.train.ablate import run_ablation
 
     r = run_ablation({"syn": [synthetic_recording]}, tmp_path / "abl", lstm_layers=(1,),

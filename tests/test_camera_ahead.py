@@ -37,13 +37,13 @@ def test_recording_camera_ahead_reads_simulation_json(tmp_path):
         recording_camera_ahead_m(tmp_path)
 
 
-def test_overlay_draws_the_prediction_where_the_camera_sees_it():
+# a prediction standing 8 m ahead: under the camera when it is 8 m ahead
+@pytest.mark.parametrize("ahead, u", [(0.0, 400 + 8 * PX_PER_M), (8.0, 400)])
+def test_overlay_draws_the_prediction_where_the_camera_sees_it(ahead, u):
     frame = np.zeros((600, 800, 3), np.uint8)
-    pred = np.array([[8.0, 0.0]] * 5)  # standing 8 m ahead: under the camera when ahead = 8
-    for ahead, u in ((0.0, 400 + 8 * PX_PER_M), (8.0, 400)):
-        img = compose(frame, pred, ahead_m=ahead)
-        red = np.all(img[:600, :800].astype(int) == PREDICTED, axis=2)
-        assert red[295:306, int(u) - 5:int(u) + 6].any(), ahead
+    img = compose(frame, np.array([[8.0, 0.0]] * 5), ahead_m=ahead)
+    red = np.all(img[:600, :800].astype(int) == PREDICTED, axis=2)
+    assert red[295:306, int(u) - 5:int(u) + 6].any()
 
 
 def test_one_data_set_one_camera(tmp_path):

@@ -56,10 +56,11 @@ def test_round_trip_is_exact(tmp_path, synthetic_recording):
         cols[f"gyr_{a}"] = rec.gyro[:, k]
     write_recording(tmp_path, cols)
     back = load_recording(tmp_path / "annotations.tsv")
-    np.testing.assert_array_equal(back.t, rec.t)
-    np.testing.assert_array_equal(back.y, rec.y)
-    assert back.tags[0] == frozenset({"bend", "braking"})
-    assert back.yaw_deg is not None
+    for a in ("frame", "t", "x", "y", "z", "speed_kmh", "steering", "imu", "gyro"):
+        np.testing.assert_array_equal(getattr(back, a), getattr(rec, a), err_msg=a)
+    assert back.image_names == rec.image_names
+    np.testing.assert_array_equal(back.yaw_deg, np.zeros(len(rec)))
+    assert back.tags == [frozenset({"bend", "braking"})] * len(rec)
 
 
 def _table(tmp_path, mutate):

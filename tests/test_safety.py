@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from edgetraj.data.stops import stopping_windows
 from edgetraj.data.windows import Windows
@@ -15,12 +16,18 @@ def _windows(targets, past, tags):
                    0.5 * np.arange(1, h + 1))
 
 
+PAST = np.array([[[-4.0, 0], [-2.0, 0], [0.0, 0]]] * 2)  # 4 m/s
+BRAKING = np.array([[1.5, 0], [2.5, 0], [3.0, 0], [3.0, 0], [3.0, 0]])
+CRUISING = np.array([[2.0, 0], [4.0, 0], [6.0, 0], [8.0, 0], [10.0, 0]])
+
+
+def _braking_and_cruising():
+    return _windows(np.stack([BRAKING, CRUISING]), PAST,
+                    [frozenset({"stopping_for_pedestrian"}), frozenset({"cruising"})])
+
+
 def test_stop_is_found_and_cv_misses_it():
-    past = np.array([[[-4.0, 0], [-2.0, 0], [0.0, 0]]] * 2)  # 4 m/s
-    braking = np.array([[1.5, 0], [2.5, 0], [3.0, 0], [3.0, 0], [3.0, 0]])
-    cruising = np.array([[2.0, 0], [4.0, 0], [6.0, 0], [8.0, 0], [10.0, 0]])
-    w = _windows(np.stack([braking, cruising]), past,
-                 [frozenset({"stopping_for_pedestrian"}), frozenset({"cruising"})])
+    w = _braking_and_cruising()
     mask, k = stopping_windows(w)
     assert mask.tolist() == [True, False]
     assert k[0] == 2  # the ego stands from the third offset on
@@ -30,14 +37,17 @@ def test_stop_is_found_and_cv_misses_it():
     assert m["stop_position_error_m"] > 5
     perfect = stop_metrics(w.target.astype(float), w)
     assert perfect["missed_stop_rate"] == 0.0 and perfect["stop_position_error_m"] < 1e-6
-    # a prediction that overshoots by 1.5 m is not a miss; by 2.5 m it is
-    for over, missed in ((1.5, 0.0), (2.5, 1.0)):
-        p = w.target.astype(float).copy()
-        p[0, 2:, 0] += over
-        assert stop_metrics(p, w)["missed_stop_rate"] == missed
     tags = per_tag(cv, w)
     assert tags["stopping_for_pedestrian"]["windows"] == 1
     assert tags["cruising"]["ade_m"] < 1e-6 and tags["bend"] == {"windows": 0}
+
+
+@pytest.mark.parametrize("over, missed", [(1.5, 0.0), (2.5, 1.0)])
+def test_a_stop_overshot_by_more_than_2_m_is_missed(over, missed):
+    w = _braking_and_cruising()
+    p = w.target.astype(float).copy()
+    p[0, 2:, 0] += over  # runs on `over` metres past where the ego stands
+    assert stop_metrics(p, w)["missed_stop_rate"] == missed
 
 
 def test_standing_car_is_not_a_stopping_window():

@@ -280,6 +280,8 @@ def test_an_interrupted_run_leaves_nothing(tmp_path):
     (dict(network="nowhere"), "unknown network"),
     (dict(camera_ahead_m=15.0), "camera-ahead"),
     (dict(camera_ahead_m=-1.0), "camera-ahead"),
+    (dict(image_size=(15, 12)), "too small"),
+    (dict(network="grid", osm="town.osm"), "give one of them"),
 ])
 def test_bad_arguments_are_one_line_errors(tmp_path, kwargs, match):
     with pytest.raises(EdgetrajError, match=match):

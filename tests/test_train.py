@@ -12,7 +12,7 @@ from edgetraj.cli import cli
 from edgetraj.data.dataset import load_dataset
 from edgetraj.data.stops import stopping_windows
 from edgetraj.errors import EdgetrajError
-from edgetraj.train.loop import batch_tensors, load_run
+from edgetraj.train.loop import batch_tensors, load_run, predict
 from edgetraj.train.model import build_model
 
 
@@ -123,7 +123,11 @@ def test_cli_train_evaluate_end_to_end(synthetic_recording, tmp_path):
         assert key in out
     assert set(out["baselines"]) == {"constant_velocity", "constant_turn_rate", "constant_turn_rate_odometry",
                                  "constant_curvature_acceleration_odometry"}
-    assert out["windows"] > 0 and out["ade_m"] > 0
+    model, cfg, _ = load_run(run)  # the test split's ADE, computed here
+    ds = load_dataset([synthetic_recording], cfg.data)
+    w = ds.split("test")
+    err = np.linalg.norm(predict(model, ds, w).astype(np.float64) - w.target, axis=-1)
+    assert out["windows"] == len(w) > 0 and out["ade_m"] == pytest.approx(float(err.mean()))
     import cv2
 
     assert cv2.imread(str(plot)) is not None
