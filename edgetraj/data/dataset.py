@@ -6,11 +6,17 @@ crossing ahead, or a stop within the horizon, while the ego moves), every one of
 train split, and only the frames those windows read are decoded. Stops before braking are a
 few windows per drive, so this is how many drives' worth of them fit in memory and in an
 epoch; a mined drive is never evaluated on, so it must not be one of the --data drives.
+
+A dataset folder (edgetraj.data.manifest: drives plus dataset.json) is accepted wherever a
+recording is, in `paths` and in `mine`: it stands for its drives, each split on its own.
+
+Frames come from the frame store (edgetraj.data.frame_store): each --data recording is a
+memory-mapped entry and a mined drive's rows are read out of its entry, so `Dataset.frames`
+is a FrameStack that copies out only the frames a batch indexes, never all drives at once.
 """
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +24,9 @@ import numpy as np
 
 from edgetraj.config import DataConfig
 from edgetraj.data.camera import recording_camera_ahead_m
-from edgetraj.data.frames import load_frames, read_frame
+from edgetraj.data.frame_store import FrameStack, read_rows
+from edgetraj.data.frames import load_frames
+from edgetraj.data.manifest import expand_recordings, table_hash
 from edgetraj.data.recording import load_recording
 from edgetraj.data.stops import stopping_windows
 from edgetraj.data.windows import SPLIT_NAMES, TRAIN, Windows, concat_windows, make_windows
@@ -29,17 +37,13 @@ MINE_MIN_SPEED_MS = 1.0  # a mined window's ego moves at its last frame (standin
 
 @dataclass
 class Dataset:
-    frames: np.ndarray   # (F, H, W, 3) uint8, all recordings concatenated
+    frames: FrameStack | np.ndarray  # (F, H, W, 3) uint8, all recordings end to end
     windows: Windows     # frame_idx points into `frames`
     sources: list[dict]  # per recording: table path, frames, sha256 of the table
     camera_ahead_m: float = 0.0  # the recordings' camera offset (edgetraj.data.camera), all equal
 
     def split(self, name: str) -> Windows:
         return self.windows.select(self.windows.split == SPLIT_NAMES[name])
-
-
-def table_hash(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def zebra_approach(w: Windows) -> np.ndarray:
@@ -65,42 +69,47 @@ def _check_images(rec) -> None:
             + (f" ({len(missing)} of {len(rec)} images missing)" if len(missing) > 1 else ""))
 
 
+def _mined_windows(rec, cfg: DataConfig) -> tuple[Windows, np.ndarray]:
+    """A mined drive's zebra-approach windows, all in the train split, renumbered to index
+    the frames they read (returned too: the drive's rows, ascending)."""
+    w = make_windows(rec, cfg)
+    w = w.select(zebra_approach(w))
+    rows, inverse = np.unique(w.frame_idx, return_inverse=True)
+    w.frame_idx = inverse.reshape(w.frame_idx.shape)
+    w.split = np.full(len(w), TRAIN, dtype=w.split.dtype)
+    return w, rows
+
+
 def load_dataset(paths, cfg: DataConfig, progress: bool = False, with_frames: bool = True,
                  mine=()) -> Dataset:
+    """`paths` (recordings or datasets) as one data set; `mine` adds the zebra-approach
+    windows of more drives to the train split (see the module docstring)."""
     if not paths:
         raise EdgetrajError("no recording given (use --data REC)")
+    size = (cfg.image_width, cfg.image_height)
     tables = set()
     frames, parts, offsets, sources, total = [], [], [], [], 0
-    for p in paths:
+    for p in expand_recordings(paths):
         rec = load_recording(p)
         tables.add(rec.table_path.resolve())
         w = make_windows(rec, cfg)
         if with_frames:
             _check_images(rec)
-            frames.append(load_frames(rec, cfg.image_width, cfg.image_height, progress=progress))
+            frames.append(load_frames(rec, *size, progress=progress))
         parts.append(w)
         offsets.append(total)
         total += len(rec)
         sources.append(_source(rec, len(rec), len(w)))
-    for p in mine:
+    for p in expand_recordings(mine):
         rec = load_recording(p)
         if rec.table_path.resolve() in tables:  # its test windows would be trained on
             raise EdgetrajError(f"--mine {p}: also given as --data (a mined drive is all "
                                 "training data; mine other drives)")
         tables.add(rec.table_path.resolve())
-        w = make_windows(rec, cfg)
-        w = w.select(zebra_approach(w))
-        # keep only the frames the kept windows read, renumbered 0..U-1
-        rows, inverse = np.unique(w.frame_idx, return_inverse=True)
-        w.frame_idx = inverse.reshape(w.frame_idx.shape)
-        w.split = np.full(len(w), TRAIN, dtype=w.split.dtype)
+        w, rows = _mined_windows(rec, cfg)
         if with_frames:
             _check_images(rec)
-            out = np.empty((len(rows), cfg.image_height, cfg.image_width, 3), np.uint8)
-            for j, i in enumerate(rows):
-                out[j] = read_frame(rec.image_path(int(i)), cfg.image_width, cfg.image_height,
-                                    row=int(i))
-            frames.append(out)
+            frames.append(read_rows(rec, rows, *size, progress=progress))
         parts.append(w)
         offsets.append(total)
         total += len(rows)
@@ -110,6 +119,6 @@ def load_dataset(paths, cfg: DataConfig, progress: bool = False, with_frames: bo
         raise EdgetrajError("--data: the recordings come from different cameras (camera_ahead_m "
                             + ", ".join(f"{Path(s['table']).parent}: {s['camera_ahead_m']:g} m"
                                         for s in sources) + "); give recordings of one camera")
-    all_frames = (np.concatenate(frames) if len(frames) > 1 else frames[0]) if with_frames else \
+    all_frames = FrameStack(frames) if with_frames else \
         np.zeros((0, cfg.image_height, cfg.image_width, 3), np.uint8)
     return Dataset(all_frames, concat_windows(parts, offsets), sources, aheads.pop())

@@ -5,13 +5,13 @@ and the torch-free runtime all call it, so a deployed model gets exactly the pix
 trained on. Resizing uses INTER_AREA (the right filter for a 6x downscale: it averages instead
 of aliasing thin lane markings away).
 
-A recording's frames are decoded once and cached as a .npy file (no pickle) keyed by the
-table, the image files' sizes and mtimes, and the target size, so epochs never decode PNGs.
+A recording's frames are decoded once into the frame store (edgetraj.data.frame_store: one
+memory-mapped .npy per recording and size, keyed by the table, the images' sizes and mtimes,
+the target size and the preprocessing code), so epochs and later runs never decode PNGs.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 
@@ -52,43 +52,12 @@ def cache_dir() -> Path:
     return Path(os.environ.get("EDGETRAJ_CACHE", Path.home() / ".cache" / "edgetraj"))
 
 
-def _cache_key(rec, width: int, height: int) -> str:
-    h = hashlib.sha256()
-    h.update(f"{rec.table_path.resolve()}|{width}x{height}|v1".encode())
-    h.update(rec.table_path.read_bytes())
-    for name in rec.image_names:
-        p = rec.root / name
-        st = p.stat() if p.is_file() else None
-        h.update(f"{name}:{st.st_size if st else -1}:{st.st_mtime_ns if st else -1}".encode())
-    return h.hexdigest()[:24]
-
-
 def load_frames(rec, width: int, height: int, progress: bool = False,
                 use_cache: bool = True) -> np.ndarray:
-    """All frames of a recording as (N, height, width, 3) uint8 RGB, cached on disk."""
-    from edgetraj.atomic import atomic_path
+    """All frames of a recording as (N, height, width, 3) uint8 RGB: with `use_cache`, a
+    read-only memory map of its frame store entry (built on first use), else decoded in RAM."""
+    from edgetraj.data import frame_store
 
-    path = cache_dir() / "frames" / f"{_cache_key(rec, width, height)}.npy"
-    if use_cache and path.is_file():
-        try:
-            arr = np.load(path, allow_pickle=False, mmap_mode=None)
-            if arr.shape == (len(rec), height, width, 3) and arr.dtype == np.uint8:
-                return arr
-        except (ValueError, OSError):
-            pass  # a damaged cache entry is rebuilt below
-    out = np.empty((len(rec), height, width, 3), np.uint8)
-    idx = range(len(rec))
-    if progress:
-        from tqdm import tqdm
-
-        idx = tqdm(idx, desc=f"frames {rec.root.name}", unit="frame", leave=False)
-    for i in idx:
-        out[i] = read_frame(rec.image_path(i), width, height, row=i)
     if use_cache:
-        try:
-            with atomic_path(path) as tmp:
-                with open(tmp, "wb") as f:
-                    np.save(f, out, allow_pickle=False)
-        except OSError:
-            pass  # a read-only cache is slower, not wrong
-    return out
+        return frame_store.open_frames(rec, width, height, progress=progress)
+    return frame_store.decode_frames(rec, width, height, progress=progress)
