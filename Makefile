@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test lint bench clean
+.PHONY: venv demo test test-scale lint bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -22,6 +22,11 @@ test: $(STAMP)
 	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q
 	$(BIN)/python benchmarks/ci_latency.py
+
+# Many drives on Ray: installs the scale extra (pinned by constraints.txt), runs its tests.
+test-scale: $(STAMP)
+	$(BIN)/pip install -q -c constraints.txt -e '.[scale]'
+	$(BIN)/python -m pytest -q tests/test_scale.py tests/test_frame_store.py
 
 bench: $(STAMP)
 	$(BIN)/pip install -q -c constraints.txt -e '.[bench]'
