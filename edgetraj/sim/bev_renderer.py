@@ -4,10 +4,11 @@ The camera model is `edgetraj.data.camera`: 15 m above the ego, looking down, FO
 PX_PER_M = 26.67 px/m on the ground, the ego at the image centre driving towards the right edge,
 the ego's left at the top. Overlays of other modules use the same model, so they line up.
 
-Speed: the static map (asphalt, junctions, sidewalks, markings, zebras) is drawn once into a
-large world-aligned image at the camera's ground scale; a frame is one `cv2.warpAffine` of the
-ego-aligned crop plus the dynamic actors (vehicles as rotated boxes scaled for their roof height
-by the pinhole model, pedestrians, the ego).
+Speed: the static map (asphalt, junctions, sidewalks, markings, zebras, and by default the
+seeded road texture of `road_texture`) is drawn once into a large world-aligned image at the
+camera's ground scale; a frame is one `cv2.warpAffine` of the ego-aligned crop plus the dynamic
+actors (vehicles as rotated boxes scaled for their roof height by the pinhole model,
+pedestrians, the ego).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import cv2
 import numpy as np
 
 from edgetraj.data.camera import IMAGE_HEIGHT, IMAGE_WIDTH, PX_PER_M, px_per_m_at_height
+from edgetraj.sim import road_texture
 from edgetraj.sim.demand import EGO_HEIGHT_M, EGO_LENGTH_M, EGO_WIDTH_M
 
 # BGR colours
@@ -37,6 +39,10 @@ PERSON_COLOURS = ((40, 40, 200), (200, 60, 60), (40, 160, 200), (160, 40, 160), 
 SIGNAL_COLOURS = ((40, 40, 230), (30, 200, 240), (60, 200, 60))  # red, yellow, green
 PERSON_HEIGHT_M = 1.7
 PERSON_RADIUS_M = 0.3
+# which road_texture surface each colour of the static map is
+SURFACE_OF_COLOUR = {GRASS: road_texture.GROUND, ASPHALT: road_texture.ASPHALT,
+                     SIDEWALK: road_texture.CONCRETE, CURB: road_texture.CONCRETE,
+                     MARKING: road_texture.PAINT, ZEBRA: road_texture.PAINT}
 MAX_MAP_PIXELS = 120_000_000  # beyond this (large OSM extracts) the map is drawn coarser
 SHIFT = 3                      # sub-pixel bits for cv2 drawing
 _F = 1 << SHIFT
@@ -84,10 +90,28 @@ def _is_sidewalk(lane) -> bool:
         and not lane.allows("bus") and not lane.allows("delivery")
 
 
+def _texture_lanes(net) -> list[road_texture.Lane]:
+    """The road lanes of the normal edges (not junction-internal ones, which overlap), for
+    the texture's lane features; `kerb_right` where a sidewalk or nothing is on the right."""
+    out = []
+    for e in net.getEdges(withInternal=False):
+        lanes = e.getLanes()
+        for i, lane in enumerate(lanes):
+            shape = road_texture.clean_polyline(lane.getShape())
+            if _is_sidewalk(lane) or shape is None:
+                continue
+            out.append(road_texture.Lane(shape, lane.getWidth(),
+                                         kerb_right=i == 0 or _is_sidewalk(lanes[i - 1])))
+    return out
+
+
 class StaticMap:
     """The network drawn once, north up, at the camera's ground scale (PX_PER_M)."""
 
-    def __init__(self, net_file, margin_m: float = 25.0, scale: float = PX_PER_M):
+    def __init__(self, net_file, margin_m: float = 25.0, scale: float = PX_PER_M,
+                 texture: bool = True, texture_seed: int = 0):
+        """`texture`: the seeded road surface of `road_texture` (False: the flat colours of
+        recordings made before it, pixel for pixel); `texture_seed` picks the texture."""
         import sumolib
 
         net = sumolib.net.readNet(str(net_file), withInternal=True,
@@ -106,7 +130,18 @@ class StaticMap:
         self.image = np.empty((int(math.ceil(h_m * self.scale)), int(math.ceil(w_m * self.scale)),
                                3), np.uint8)
         self.image[:] = GRASS
+        # what each pixel is (road_texture's labels), drawn beside the colours: the texture
+        # needs it, the flat map does not
+        self.surface = np.zeros(self.image.shape[:2], np.uint8) if texture else None
         self._draw(net)
+        # recorded in simulation.json by the orchestrator: None is the flat map
+        self.road_texture = None
+        if texture:
+            road_texture.texture_map(self.image, self.surface, self.to_px, self.scale,
+                                     _texture_lanes(net), texture_seed)
+            self.road_texture = {"version": road_texture.TEXTURE_VERSION,
+                                 "seed": int(texture_seed)}
+        self.surface = None  # 1 byte a map pixel, not needed for frames
 
     def to_px(self, pts) -> np.ndarray:
         pts = np.asarray(pts, dtype=np.float64)
@@ -116,11 +151,16 @@ class StaticMap:
     def _poly(self, pts, colour) -> None:
         p = np.round(self.to_px(pts) * _F).astype(np.int32)
         cv2.fillPoly(self.image, [p], colour, cv2.LINE_AA, SHIFT)
+        if self.surface is not None:
+            cv2.fillPoly(self.surface, [p], SURFACE_OF_COLOUR[colour], cv2.LINE_8, SHIFT)
 
     def _line(self, pts, colour, width_m: float) -> None:
         p = np.round(self.to_px(pts) * _F).astype(np.int32)
-        cv2.polylines(self.image, [p], False, colour, max(1, round(width_m * self.scale)),
-                      cv2.LINE_AA, SHIFT)
+        thickness = max(1, round(width_m * self.scale))
+        cv2.polylines(self.image, [p], False, colour, thickness, cv2.LINE_AA, SHIFT)
+        if self.surface is not None:
+            cv2.polylines(self.surface, [p], False, SURFACE_OF_COLOUR[colour], thickness,
+                          cv2.LINE_8, SHIFT)
 
     def _draw(self, net) -> None:
         edges = net.getEdges(withInternal=True)
