@@ -41,8 +41,8 @@ SURFACE_GAIN = np.array([1.1, 1.0, 0.5, 0.3], np.float32)
 # other and with the 12 m dash period
 MOTTLE_OCTAVES = ((0.45, 5.0), (1.1, 6.0), (2.7, 6.0))
 # grain: white noise on the smooth fields' ~0.1 m cells (grey levels); averaged away at 128x96.
-# Not per pixel: a per-pixel grain of 3.5 levels made a PNG frame 45 % larger (480 kB) and
-# its encoding twice as slow, for nothing the model sees
+# Not per pixel: a per-pixel grain of 3.5 levels made the PNG frames 480 kB (340 kB without
+# grain, 400 kB with this) and their encoding twice as slow, for nothing the model sees
 GRAIN_STD = 3.0
 SHADOW_DEPTH = 0.38     # a full shadow keeps 62 % of the light
 FEATURE_ZERO = 128      # the features layer is uint8 grey-level offsets around this
