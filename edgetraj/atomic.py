@@ -42,6 +42,16 @@ def _alive(pid: int) -> bool:
     return True
 
 
+@contextlib.contextmanager
+def _naming(target: Path) -> Iterator[None]:
+    """A file-system error while making a temporary name reports the target the user gave,
+    not our hidden temporary name."""
+    try:
+        yield
+    except OSError as e:
+        raise OSError(e.errno, e.strerror, str(target)) from None
+
+
 def sweep_stale_temps(path: str | os.PathLike) -> list[Path]:
     """Remove the temporary files and folders that killed edgetraj processes left beside
     `path` (ours by name, their PID no longer running). Returns what was removed."""
@@ -71,15 +81,20 @@ def sweep_stale_temps(path: str | os.PathLike) -> list[Path]:
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside `path`; on success rename it to `path`, else delete it."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    sweep_stale_temps(path)
-    fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(path), suffix=".tmp", dir=path.parent)
+    with _naming(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        sweep_stale_temps(path)
+        fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(path), suffix=".tmp", dir=path.parent)
     os.close(fd)
     tmp = Path(tmp)
     tmp.chmod(0o666 & ~_umask())  # mkstemp makes 0600; artefacts get the usual permissions
     try:
         yield tmp
         os.replace(tmp, path)
+    except OSError as e:
+        if e.filename in (str(tmp), tmp):  # a full disk while writing: name the target
+            raise OSError(e.errno, e.strerror, str(path)) from None
+        raise
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -129,9 +144,11 @@ def temp_directory(beside: str | os.PathLike) -> Path:
     """A new temporary folder named for `beside` (swept like the others once its writer is
     gone); the caller renames or removes it."""
     beside = Path(beside)
-    beside.parent.mkdir(parents=True, exist_ok=True)
-    sweep_stale_temps(beside)
-    tmp = Path(tempfile.mkdtemp(prefix=_temp_prefix(beside), suffix=".tmp", dir=beside.parent))
+    with _naming(beside):
+        beside.parent.mkdir(parents=True, exist_ok=True)
+        sweep_stale_temps(beside)
+        tmp = Path(tempfile.mkdtemp(prefix=_temp_prefix(beside), suffix=".tmp",
+                                    dir=beside.parent))
     tmp.chmod(0o777 & ~_umask())  # mkdtemp makes 0700
     return tmp
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import click
 
 from edgetraj import __version__
-from edgetraj.errors import EdgetrajError
+from edgetraj.errors import EdgetrajError, describe_os_error
 
 # Exit 1 is what Python gives an uncaught exception, so it only ever means a bug; click's own
 # usage errors exit 2 like EdgetrajError; a verdict that failed gets a code of its own so a
@@ -55,6 +55,9 @@ class _Group(click.Group):
         except EdgetrajError as e:
             click.echo(f"edgetraj: error: {e}", err=True)
             ctx.exit(e.exit_code)
+        except OSError as e:  # the machine's fault (read-only, disk full, not a folder, ...)
+            click.echo(f"edgetraj: error: {describe_os_error(e)}", err=True)
+            ctx.exit(EXIT_USER_ERROR)
         except KeyboardInterrupt:
             click.echo("edgetraj: interrupted", err=True)
             ctx.exit(EXIT_INTERRUPTED)
@@ -112,16 +115,29 @@ def _streaming_option(help: str, multiple: bool = False):
 
 @cli.command()
 @click.option("--data", "data", required=True, type=click.Path(), metavar="REC",
-              help="Recording folder or annotation table to inspect.")
+              help="Recording folder, annotation table or dataset folder (every drive) to "
+                   "inspect.")
+@click.option("--quick", is_flag=True,
+              help="Decode a sample of about 50 frames instead of every frame (the headers "
+                   "of all images are still read).")
 @_json_option
-def inspect(data, as_json):
+def inspect(data, quick, as_json):
     """Summarise a recording and list every problem found, with its row."""
     from edgetraj.data.inspect_recording import format_report, inspect_recording
+    from edgetraj.data.manifest import expand_recordings, is_dataset
 
-    report = inspect_recording(data)
-    _print_result(report, as_json, format_report)
-    if not report["usable"]:
-        raise EdgetrajError(f"{report['table']}: not usable: {report['fatal'][0]}")
+    if not is_dataset(data):
+        report = inspect_recording(data, quick=quick)
+        _print_result(report, as_json, format_report)
+        if not report["usable"]:
+            raise EdgetrajError(f"{report['table']}: not usable: {report['fatal'][0]}")
+        return
+    reports = [inspect_recording(p, quick=quick) for p in expand_recordings([data])]
+    _print_result(reports, as_json, lambda rs: "\n\n".join(format_report(r) for r in rs))
+    bad = [r for r in reports if not r["usable"]]
+    if bad:
+        raise EdgetrajError(f"{data}: {len(bad)} of {len(reports)} drives not usable, first "
+                            f"{bad[0]['table']}: {bad[0]['fatal'][0]}")
 
 
 @cli.command()
@@ -319,15 +335,37 @@ def predict(model, streaming, data, out, video, video_fps, every, threads, overw
 @click.option("--sensor-noise", is_flag=True, help="Add seeded Gaussian IMU/gyro noise.")
 @click.option("--camera-ahead", type=float, default=0.0, show_default=True,
               help="Metres the BEV camera sits ahead of the ego (0: the paper's camera).")
+@click.option("--flat-road", is_flag=True,
+              help="Flat asphalt colours as in recordings before the road texture (default: a "
+                   "seeded textured surface, docs/simulator.md).")
+@click.option("--seeds", default=None, metavar="LIST",
+              help="Many drives, one per Ray task, into the dataset folder --out, e.g. 0-31 "
+                   "(the 'scale' extra); a re-run skips finished drives.")
+@click.option("--address", default=None, metavar="ADDR",
+              help="With --seeds: a Ray cluster (HOST:PORT, ray://HOST:PORT, auto; default "
+                   "RAY_ADDRESS, else this machine).")
+@click.option("--workers", type=click.IntRange(1), default=None,
+              help="With --seeds: drives at once (default: all cores).")
+@click.option("--frame-store/--no-frame-store", default=False,
+              help="With --seeds: also build each drive's frame store at the model's size.")
 @_overwrite_option
 @_quiet_option
 @_json_option
 def simulate(out, level, seed, frames, frame_interval, network, osm, sensor_noise, camera_ahead,
-             overwrite, quiet, as_json):
-    """Simulate a Level 1/2 recording with SUMO and the BEV camera renderer."""
+             flat_road, seeds, address, workers, frame_store, overwrite, quiet, as_json):
+    """Simulate a Level 1/2 recording with SUMO and the BEV camera renderer (with --seeds:
+    a dataset of many drives on Ray, with a dataset.json manifest)."""
     import sys
 
     from edgetraj.sim import simulate as run_simulation
+
+    if seeds is not None:
+        return _simulate_many(out, level, seeds, frames, address, workers, frame_store, quiet,
+                              as_json, overwrite, frame_interval=frame_interval,
+                              network=network, osm=osm, sensor_noise=sensor_noise,
+                              camera_ahead_m=camera_ahead, road_texture=not flat_road)
+    if address or workers or frame_store:
+        raise EdgetrajError("--address/--workers/--frame-store: only with --seeds")
 
     with click.progressbar(length=1, label="simulate", hidden=quiet, file=sys.stderr) as bar:
         def on_frame(done, total):
@@ -337,7 +375,8 @@ def simulate(out, level, seed, frames, frame_interval, network, osm, sensor_nois
         r = run_simulation(out, level=int(level), seed=seed, frames=frames,
                            frame_interval=frame_interval, network=network, osm=osm,
                            overwrite=overwrite, sensor_noise=sensor_noise,
-                           camera_ahead_m=camera_ahead, on_frame=on_frame)
+                           camera_ahead_m=camera_ahead, on_frame=on_frame,
+                           road_texture=not flat_road)
 
     def summary_line(r):
         tags = ", ".join(f"{k} {v}" for k, v in r["tags"].items())
@@ -346,6 +385,26 @@ def simulate(out, level, seed, frames, frame_interval, network, osm, sensor_nois
                 f"tags: {tags}")
 
     _print_result(r, as_json, summary_line)
+
+
+def _simulate_many(out, level, seeds, frames, address, workers, frame_store, quiet, as_json,
+                   overwrite, **simulate_kwargs) -> None:
+    """`simulate --seeds`: edgetraj.scale.simulate_many, one drive per Ray task."""
+    if overwrite:
+        raise EdgetrajError("--overwrite: not with --seeds (a re-run keeps finished drives and "
+                            "simulates missing or changed ones)")
+    from edgetraj.config import DataConfig
+    from edgetraj.scale import parse_seeds, simulate_many
+
+    d = DataConfig()
+    r = simulate_many(out, int(level), parse_seeds(seeds), frames=frames, address=address,
+                      workers=workers, progress=not quiet,
+                      frame_store_size=(d.image_width, d.image_height) if frame_store else None,
+                      **simulate_kwargs)
+    _print_result(r, as_json, lambda r: (
+        f"dataset {out}: {len(r['simulated'])} drives simulated, {len(r['skipped'])} already "
+        f"complete in {r['wall_s']:.0f} s (Ray start-up {r['ray_start_s']:.1f} s); "
+        f"manifest {r['manifest']}"))
 
 
 @cli.command()

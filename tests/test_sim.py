@@ -362,10 +362,10 @@ def test_osm_import_drives_on_a_real_extract(tmp_path):
 
 
 def _asphalt_share(png: Path) -> float:
-    from edgetraj.sim.bev_renderer import ASPHALT
-
-    img = cv2.imread(str(png))
-    return float(np.all(img == ASPHALT, axis=2).mean())
+    """The share of grey, darkish pixels: asphalt, flat or textured (grass and sidewalks are
+    coloured or bright)."""
+    img = cv2.imread(str(png)).astype(int)
+    return float(((np.ptp(img, axis=2) <= 8) & (img.mean(axis=2) < 125)).mean())
 
 
 def test_every_frame_shows_the_road(busy):

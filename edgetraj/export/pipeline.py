@@ -26,14 +26,13 @@ import json
 import os
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 from edgetraj import __version__
-from edgetraj.atomic import write_json
+from edgetraj.atomic import temp_directory, write_json
 from edgetraj.errors import EdgetrajError
 from edgetraj.export.artefacts import (
     PARITY_BATCHES,
@@ -108,7 +107,7 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
     """Export a run folder; returns the content of export.json.
 
     The accuracy gate never raises: a failing INT8 model is written and marked
-    `"status": "failed"` in export.json (the CLI exits 1 on it; the user decides).
+    `"status": "failed"` in export.json (the CLI exits 3 on it; the user decides).
     `gemm_convs` opts into the AMX-INT8 conv rewrite (`onnx_passes.gemm_path_convs`): faster
     for a runtime on one thread, slower on two with spinning off (docs/export.md).
     """
@@ -120,8 +119,14 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
     table = build_artefacts(data)
     rows = [r for r in table if streaming or not r.streaming]
 
-    out.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=".export-", suffix=".tmp", dir=out))
+    created = not out.exists()
+    try:
+        # named so that the next export sweeps it if this process is killed (atomic.py)
+        work = temp_directory(out / "export")
+    except OSError:
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
     try:
         files: dict[str, dict] = {}
 
@@ -165,8 +170,14 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
         report["seconds"] = round(time.perf_counter() - t_start, 2)
         write_json(work / "export.json", report)
         _commit(work, out, list(files), [r.file(p) for r in table for p in PRECISIONS])
+    except OSError as e:
+        if e.filename is None:  # some writers (onnx, torch) do not say where: name the folder
+            raise OSError(e.errno, e.strerror, str(out)) from None
+        raise
     finally:
         shutil.rmtree(work, ignore_errors=True)
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()  # a failed first export leaves no empty folder behind
     for w_ in warn:
         say(f"warning: {w_}")
     return json.loads((out / "export.json").read_text())

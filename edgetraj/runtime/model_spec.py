@@ -229,6 +229,8 @@ class ModelSpec:
         path = Path(path)
         if not path.is_file():
             raise EdgetrajError(f"{path}: model file not found")
+        if path.stat().st_size == 0:
+            raise EdgetrajError(f"{path}: empty file (0 bytes), not an ONNX model")
         try:
             model = onnx.load(str(path), load_external_data=False)
         except Exception as e:  # onnx raises DecodeError and friends for a damaged file

@@ -73,6 +73,8 @@ def make_session(path: str | os.PathLike, threads: int = 2, spinning: bool = Tru
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise EdgetrajError(f"{path}: model file not found")
+    if os.path.getsize(path) == 0:  # ORT loads 0 bytes as an empty graph without complaint
+        raise EdgetrajError(f"{path}: empty file (0 bytes), not an ONNX model")
     so = session_options(threads, spinning, optimization, optimized_model_path)
     try:
         return ort.InferenceSession(path, sess_options=so, providers=["CPUExecutionProvider"])

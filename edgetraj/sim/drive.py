@@ -8,7 +8,6 @@ Data flow: network.build_network (netconvert) -> demand.write_demand -> traffic.
 from __future__ import annotations
 
 import importlib.util
-import json
 import tempfile
 import time
 from collections import Counter
@@ -19,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from edgetraj.atomic import atomic_directory
+from edgetraj.atomic import atomic_directory, write_json
 from edgetraj.data.recording import write_recording
 from edgetraj.errors import EdgetrajError
 from edgetraj.sim import bev_renderer, demand, levels, sensors, tags, traffic
@@ -31,13 +30,18 @@ EPOCH = 1_700_000_000.0  # Timestamp of simulation time 0: fixed, so the seed al
 # faster than OpenCV's default (adaptive filters) at about the same size (~27 kB a frame);
 # measured against the "sub"/"up" filters too, which cost 15-20 % more time here.
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+# A textured road does not compress like flat colours (~400 kB a frame unfiltered); the "sub"
+# filter brings it to ~320 kB at the same encoding time (docs/simulator.md, "The road texture").
+PNG_PARAMS_TEXTURED = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER,
+                       cv2.IMWRITE_PNG_FILTER_SUB]
 
 
 def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int | None = None,
              frame_interval: float = 0.5, network: str = "ring", osm: str | Path | None = None,
              overwrite: bool = False, image_size: tuple[int, int] = (800, 600),
              sensor_noise: bool = False, camera_ahead_m: float = 0.0, workers: int = 3,
-             on_frame: Callable[[int, int], None] | None = None) -> dict:
+             on_frame: Callable[[int, int], None] | None = None,
+             road_texture: bool = True) -> dict:
     """Simulate one recording into `out`; returns a summary (also saved as simulation.json,
     without the timings).
 
@@ -45,7 +49,8 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
     level's (1000 / 5000). `image_size` other than 800x600 keeps the
     camera's field of view (for quick tests). `camera_ahead_m` moves the camera forward along
     the ego's axis (0: the paper's camera, centred on the ego; see edgetraj.data.camera).
-    `on_frame(done, total)` reports progress.
+    `on_frame(done, total)` reports progress. `road_texture` draws the seeded road surface
+    (sim/road_texture.py, seeded by `seed`); False gives the flat colours of older recordings.
     """
     for mod in ("libsumo", "sumolib"):  # fail here in one line, not in the child process
         if importlib.util.find_spec(mod) is None:
@@ -73,9 +78,11 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
         run = traffic.TrafficRun(cfg)
         run.start()  # SUMO loads and warms up in its process while we draw the static map
         t0 = time.perf_counter()
-        renderer = _renderer(run, info.net_file, image_size, camera_ahead_m)
+        renderer = _renderer(run, info.net_file, image_size, camera_ahead_m,
+                             road_texture, seed)
         timings["static_map_s"] = time.perf_counter() - t0
-        recorded = _record(run, renderer, tmp, n_frames, workers, on_frame)
+        png = PNG_PARAMS_TEXTURED if road_texture else PNG_PARAMS
+        recorded = _record(run, renderer, tmp, n_frames, workers, on_frame, png)
         timings["simulate_and_render_s"] = time.perf_counter() - t0
         columns, frame_tags = _annotations(run.trace, recorded, seed, sensor_noise)
         write_recording(tmp, columns)
@@ -85,10 +92,11 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
             "network": info.name, "osm": str(osm) if osm is not None else None,
             "image_size": list(image_size), "camera_ahead_m": float(camera_ahead_m),
             "sensor_noise": bool(sensor_noise),
+            "road_texture": renderer.static.road_texture,  # None: flat colours
             "traffic": {k: v for k, v in run.summary.items() if k != "pass_events"},
             "tags": {t: tag_counts.get(t, 0) for t in sorted(tag_counts)},
         }
-        (tmp / "simulation.json").write_text(json.dumps(summary, indent=2) + "\n")
+        write_json(tmp / "simulation.json", summary)
     timings["total_s"] = time.perf_counter() - t_start
     return summary | {"out": str(out), "timings": timings,
                       "pass_events": run.summary.get("pass_events", [])}
@@ -114,14 +122,16 @@ def _check_arguments(n_frames: int, frames, frame_interval: float, image_size,
     return int(round(steps))
 
 
-def _renderer(run: traffic.TrafficRun, net_file, image_size, camera_ahead_m: float):
+def _renderer(run: traffic.TrafficRun, net_file, image_size, camera_ahead_m: float,
+              road_texture: bool, seed: int):
     """The frame renderer over the network's static map; stops the started `run` if the map
     cannot be drawn (nothing else would)."""
     w, _ = image_size
     try:
         # at the frames' own scale: a 160x120 test frame needs a map 25x smaller
         static = bev_renderer.StaticMap(
-            net_file, scale=bev_renderer.PX_PER_M * min(1.0, w / bev_renderer.IMAGE_WIDTH))
+            net_file, scale=bev_renderer.PX_PER_M * min(1.0, w / bev_renderer.IMAGE_WIDTH),
+            texture=road_texture, texture_seed=seed)
     except BaseException:
         run.close()
         raise
@@ -129,11 +139,11 @@ def _renderer(run: traffic.TrafficRun, net_file, image_size, camera_ahead_m: flo
 
 
 def _record(run: traffic.TrafficRun, renderer, tmp: Path, n_frames: int, workers: int,
-            on_frame) -> list[traffic.Frame]:
+            on_frame, png_params: list[int]) -> list[traffic.Frame]:
     """Iterate the run, drawing and writing each frame's PNG in `workers` threads; the frames."""
     def draw(i: int, frame) -> None:
         img = renderer.render(frame)
-        ok, buf = cv2.imencode(".png", img, PNG_PARAMS)
+        ok, buf = cv2.imencode(".png", img, png_params)
         if not ok:
             raise RuntimeError(f"PNG encoding failed for frame {i}")
         (tmp / f"{i}.png").write_bytes(buf.tobytes())
