@@ -234,7 +234,7 @@ RANGES = {
     "model.head_fc1": (1, 65536, True), "model.head_fc2": (1, 65536, True),
     "model.standstill_speed": (0, 50, True),
     "train.batch_size": (1, 100_000, True), "train.epochs": (1, 100_000, True),
-    "train.lr": (0, 10, False), "train.weight_decay": (0, 10, True),
+    "train.lr": (0, 10, True), "train.weight_decay": (0, 10, True),
     "train.patience": (1, 100_000, True), "train.stop_weight": (0, 1e6, False),
     "train.stop_weight_from_epoch": (1, 100_000, True), "train.overshoot_weight": (0, 1e6, False),
     "train.seed": (0, 2**32 - 1, True), "train.threads": (1, 1024, True),

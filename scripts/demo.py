@@ -1,7 +1,12 @@
 """The main job end to end on the embedded default data, as a user would type it.
 
-    simulate (Level 1) -> inspect -> train -> evaluate -> export (FP32 + INT8) -> budget
-    -> bench -> predict
+    simulate (Level 1) -> inspect -> train (the recommended model, and the paper's
+    image-only one beside it) -> evaluate both -> export the recommended one (FP32 + INT8)
+    -> budget -> bench -> predict
+
+The recommended model fuses the car's own speed and yaw rate and predicts a correction to a
+constant-curvature-and-acceleration extrapolation (docs/results.md): it is what we deploy.
+The paper's model sees images only; the demo shows it beside the other, on the same split.
 
 Each stage is the real `edgetraj` command in a subprocess. A user error or a crash (exit 2
 or 1) stops the script with that command's exit code; a failed verdict (exit 3: the INT8
@@ -26,6 +31,9 @@ EDGETRAJ = str(Path(sys.executable).with_name("edgetraj"))
 # Demo-sized training: the paper's ranges allow 10-40 epochs; 12 with early stopping fits
 # the 5-minute budget on 2 cores.
 TRAIN_SETTINGS = ["--set", "train.epochs=12", "--set", "train.patience=4"]
+# The model to deploy on a car with speed and yaw rate on its bus (README, docs/results.md).
+RECOMMENDED = ["--set", "model.odometry=true", "--set", "model.prior=cca",
+               "--set", "model.standstill_speed=0.1", "--set", "train.target_norm=shared"]
 EXIT_VERDICT_FAILED = 3  # edgetraj's exit code for a failed verdict (`edgetraj --help`)
 
 
@@ -51,14 +59,20 @@ def main() -> None:
         shutil.rmtree(OUT)
     OUT.mkdir(parents=True)
     rec, run_dir, export, pred_dir = OUT / "level1", OUT / "run", OUT / "export", OUT / "predict"
+    paper_dir = OUT / "run-paper"
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
 
     run("simulate", ["simulate", "--level", "1", "--out", str(rec), "--seed", "0"], timings)
     insp = run("inspect", ["inspect", "--data", str(rec), "--json"], timings, capture_json=True)
-    run("train", ["train", "--data", str(rec), "--out", str(run_dir), *TRAIN_SETTINGS], timings)
+    run("train", ["train", "--data", str(rec), "--out", str(run_dir), *TRAIN_SETTINGS,
+                  *RECOMMENDED], timings)
     ev = run("evaluate", ["evaluate", "--run", str(run_dir), "--data", str(rec), "--json",
                           "--plot", str(OUT / "test_paths.png")], timings, capture_json=True)
+    run("train paper", ["train", "--data", str(rec), "--out", str(paper_dir), *TRAIN_SETTINGS],
+        timings)
+    ev_paper = run("evaluate paper", ["evaluate", "--run", str(paper_dir), "--data", str(rec),
+                                      "--json"], timings, capture_json=True)
 
     exp = run("export", ["export", "--run", str(run_dir), "--out", str(export), "--json"],
               timings, capture_json=True)
@@ -81,12 +95,18 @@ def main() -> None:
           f"{insp['path_length_m']:.0f} m driven, {insp['stops']} stops  ({rec})")
     if insp.get("tags"):
         print("          tags: " + ", ".join(f"{k} {v}" for k, v in insp["tags"].items() if v))
-    print(f"model     {run_dir}  (test windows: {ev['windows']})")
+    print(f"model     {run_dir}: images + speed and yaw rate, a correction to the CCA "
+          f"extrapolation (test windows: {ev['windows']})")
     print(f"          {'':40s} {'ADE m':>7s} {'FDE m':>7s} {'ARMSE m':>8s} {'AMAPE %':>8s}")
-    rows = [("CNN-LSTM (FP32)", ev)] + list(ev["baselines"].items())
+    rows = [("CNN-LSTM recommended (FP32)", ev), ("CNN-LSTM paper, images only", ev_paper)] \
+        + list(ev["baselines"].items())
     for name, m in rows:
         print(f"          {name:40s} {m['ade_m']:7.3f} {m['fde_m']:7.3f} {m['armse']:8.3f} "
               f"{m['amape']:8.1f}")
+    best = min(ev["baselines"].items(), key=lambda kv: kv[1]["ade_m"])
+    print(f"          the recommended model's ADE is {ev['ade_m'] / best[1]['ade_m']:.2f}x the best "
+          f"baseline's ({best[0]}); the image-only model's "
+          f"{ev_paper['ade_m'] / best[1]['ade_m']:.2f}x")
     acc = exp["accuracy"]
     print(f"          {'INT8 (ONNX Runtime)':40s} {acc['int8']['ade_m']:7.3f} "
           f"{acc['int8']['fde_m']:7.3f}   (INT8 ADE {100 * acc['ade_increase_rel']:+.2f} % vs FP32, "

@@ -155,7 +155,7 @@ def test_over_budget_is_exit_3_with_the_report_still_printed(tmp_path):
 def test_a_crash_is_exit_1_with_its_traceback_not_a_user_error(monkeypatch):
     import edgetraj.data.inspect_recording as inspect_module
 
-    def bug(path):
+    def bug(path, **kwargs):
         raise ZeroDivisionError("a bug in edgetraj")
 
     monkeypatch.setattr(inspect_module, "inspect_recording", bug)
@@ -167,7 +167,7 @@ def test_a_crash_is_exit_1_with_its_traceback_not_a_user_error(monkeypatch):
 def test_ctrl_c_is_exit_130_not_a_crash(monkeypatch):
     import edgetraj.data.inspect_recording as inspect_module
 
-    def interrupted(path):
+    def interrupted(path, **kwargs):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(inspect_module, "inspect_recording", interrupted)

@@ -153,7 +153,7 @@ class TemporalHead(nn.Module):
     def output(self, hidden: torch.Tensor, odometry: torch.Tensor | None) -> torch.Tensor:
         """Last LSTM hidden state (B, hidden) -> 2H outputs: the head, plus the prior, with
         the correction switched off at standstill. The one place the streaming step model
-        (export._step_module) shares with forward()."""
+        (export/torch_wrappers.py, Step) shares with forward()."""
         y = self.head(hidden)
         if self.prior == "none":
             return y
