@@ -2,8 +2,11 @@
 
 `preprocess_frame` is the one definition of what the model sees; training, export calibration
 and the torch-free runtime all call it, so a deployed model gets exactly the pixels it was
-trained on. Resizing uses INTER_AREA (the right filter for a 6x downscale: it averages instead
-of aliasing thin lane markings away).
+trained on. Resizing averages (a plain 6x subsample would alias thin lane markings away):
+halvings by area while the frame is at least twice the target, then one bilinear step of
+less than 2x, where every source pixel still contributes. That is OpenCV's fast path: 800x600
+-> 128x96 costs about a seventh of a direct INTER_AREA at the non-integer factor 6.25, and
+differs from it by 0.06 grey levels on average (docs/results.md, "Preprocessing").
 
 A recording's frames are decoded once into the frame store (edgetraj.data.frame_store: one
 memory-mapped .npy per recording and size, keyed by the table, the images' sizes and mtimes,
@@ -31,9 +34,11 @@ def preprocess_frame(bgr: np.ndarray, width: int, height: int, source: str = "fr
     if bgr.shape[1] * 3 != bgr.shape[0] * 4:
         raise EdgetrajError(
             f"{source}: {bgr.shape[1]}x{bgr.shape[0]} is not 4:3 (the paper's camera is 800x600)")
+    while bgr.shape[1] >= 2 * width and bgr.shape[0] >= 2 * height:
+        bgr = cv2.resize(bgr, (bgr.shape[1] // 2, bgr.shape[0] // 2), interpolation=cv2.INTER_AREA)
     if bgr.shape[:2] != (height, width):
-        bgr = cv2.resize(bgr, (width, height), interpolation=cv2.INTER_AREA)
-    return np.ascontiguousarray(bgr[:, :, ::-1])
+        bgr = cv2.resize(bgr, (width, height), interpolation=cv2.INTER_LINEAR)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def read_frame(path: Path, width: int, height: int, row: int | None = None) -> np.ndarray:
