@@ -40,7 +40,7 @@ def _pick(w, tag: str):
     return idx[int(np.argmax(lat))]
 
 
-def paths_figure(ds, w, preds: dict[str, np.ndarray], path: Path) -> list[str]:
+def tagged_paths_figure(ds, w, preds: dict[str, np.ndarray], path: Path) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -171,7 +171,7 @@ def write_report(ds, w, pred: np.ndarray, rec, out: Path, header: dict,
         rep["int8"] = safety_report(int8_pred, w)
         rep["int8_vs_fp32"] = int8_error_figure(w, pred, int8_pred, out / "int8_error.png")
         preds["CNN-LSTM INT8"] = int8_pred
-    rep["paths_figure_tags"] = paths_figure(ds, w, preds | base, out / "paths.png")
+    rep["paths_figure_tags"] = tagged_paths_figure(ds, w, preds | base, out / "paths.png")
     # the speed trace is the first recording's; its windows come first in `w`
     rep["speed_profile"] = speed_profile_figure(
         rec.t, rec.speed_kmh, w, {"CNN-LSTM": pred, "constant_velocity": base["constant_velocity"]},
