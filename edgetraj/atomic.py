@@ -92,7 +92,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         yield tmp
         os.replace(tmp, path)
     except OSError as e:
-        if e.filename in (str(tmp), tmp):  # a full disk while writing: name the target
+        # a full disk while writing (a write() error names no file): name the target
+        if e.filename in (str(tmp), tmp, None):
             raise OSError(e.errno, e.strerror, str(path)) from None
         raise
     finally:

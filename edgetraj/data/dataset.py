@@ -17,7 +17,7 @@ is a FrameStack that copies out only the frames a batch indexes, never all drive
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -41,9 +41,43 @@ class Dataset:
     windows: Windows     # frame_idx points into `frames`
     sources: list[dict]  # per recording: table path, frames, sha256 of the table
     camera_ahead_m: float = 0.0  # the recordings' camera offset (edgetraj.data.camera), all equal
+    # per source, the recording's rows its frames are (None: all, in order; a mined drive's
+    # few rows otherwise), so that a frame can be named by its table and row
+    source_rows: list = field(default_factory=list)
 
     def split(self, name: str) -> Windows:
         return self.windows.select(self.windows.split == SPLIT_NAMES[name])
+
+    def locate(self, frame: int) -> str:
+        """`TABLE row R` for index `frame` into `frames` (for messages)."""
+        start = 0
+        rows = self.source_rows or [None] * len(self.sources)
+        for source, picked in zip(self.sources, rows, strict=True):
+            if frame < start + source["frames"]:
+                r = frame - start
+                return f"{source['table']} row {int(picked[r]) if picked is not None else r}"
+            start += source["frames"]
+        return f"frame {frame}"
+
+
+def check_finite(ds: Dataset, w: Windows, odometry: bool) -> None:
+    """Refuse windows whose targets (or, for a model that reads them, odometry) are not
+    finite, naming the table and row: one NaN there makes every loss NaN."""
+    bad = ~np.isfinite(w.target).all(axis=(1, 2))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise EdgetrajError(f"{ds.locate(int(w.frame_idx[i, -1]))}: the future positions "
+                            "from this row are not finite (x/y_vehicle_coordinates, yaw_deg or "
+                            "Timestamp: see edgetraj inspect); the loss would be NaN")
+    if not odometry:
+        return
+    bad = np.argwhere(~np.isfinite(w.odometry))
+    if len(bad):
+        i, j, k = (int(v) for v in bad[0])
+        what = "speed_vehicle" if k == 0 else "the yaw rate (from yaw_deg or the positions)"
+        raise EdgetrajError(f"{ds.locate(int(w.frame_idx[i, j]))}: {what} is not finite (NaN "
+                            "odometry) and the model reads odometry (model.odometry = true); "
+                            "fix the row, or train without odometry")
 
 
 def zebra_approach(w: Windows) -> np.ndarray:
@@ -56,7 +90,8 @@ def zebra_approach(w: Windows) -> np.ndarray:
 
 def _source(rec, frames: int, windows: int) -> dict:
     """What run.json records of a recording (its table, what was used of it, its hash)."""
-    return {"table": str(rec.table_path), "frames": frames, "windows": windows,
+    # resolved: a run is used from other folders than it was trained in (export, ablate)
+    return {"table": str(rec.table_path.resolve()), "frames": frames, "windows": windows,
             "sha256": table_hash(rec.table_path),
             "camera_ahead_m": recording_camera_ahead_m(rec.root)}
 
@@ -89,6 +124,7 @@ def load_dataset(paths, cfg: DataConfig, progress: bool = False, with_frames: bo
     size = (cfg.image_width, cfg.image_height)
     tables = set()
     frames, parts, offsets, sources, total = [], [], [], [], 0
+    source_rows: list[np.ndarray | None] = []
     for p in expand_recordings(paths):
         rec = load_recording(p)
         tables.add(rec.table_path.resolve())
@@ -100,6 +136,7 @@ def load_dataset(paths, cfg: DataConfig, progress: bool = False, with_frames: bo
         offsets.append(total)
         total += len(rec)
         sources.append(_source(rec, len(rec), len(w)))
+        source_rows.append(None)
     for p in expand_recordings(mine):
         rec = load_recording(p)
         if rec.table_path.resolve() in tables:  # its test windows would be trained on
@@ -114,6 +151,7 @@ def load_dataset(paths, cfg: DataConfig, progress: bool = False, with_frames: bo
         offsets.append(total)
         total += len(rows)
         sources.append(_source(rec, len(rows), len(w)) | {"mined": True})
+        source_rows.append(rows)
     aheads = {s["camera_ahead_m"] for s in sources}
     if len(aheads) > 1:  # one model sees one camera: mixing them would blur what it learns
         raise EdgetrajError("--data: the recordings come from different cameras (camera_ahead_m "
@@ -121,4 +159,5 @@ def load_dataset(paths, cfg: DataConfig, progress: bool = False, with_frames: bo
                                         for s in sources) + "); give recordings of one camera")
     all_frames = FrameStack(frames) if with_frames else \
         np.zeros((0, cfg.image_height, cfg.image_width, 3), np.uint8)
-    return Dataset(all_frames, concat_windows(parts, offsets), sources, aheads.pop())
+    return Dataset(all_frames, concat_windows(parts, offsets), sources, aheads.pop(),
+                   source_rows)

@@ -6,6 +6,8 @@ A run folder holds everything needed to use or resume the run, none of it pickle
     model.safetensors  best weights (incl. the target normalisation buffers)
     metrics.csv        one row per epoch
     last.safetensors, optimizer.safetensors, state.json   to resume (--resume)
+state.json is written last in each epoch, with the random state; a resumed run equals the
+uninterrupted one bit for bit (edgetraj.train.run_folder).
 """
 
 from __future__ import annotations
@@ -20,16 +22,27 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+from safetensors.torch import save as save_tensors
 
 from edgetraj import __version__
-from edgetraj.atomic import atomic_path, write_json, write_text
+from edgetraj.atomic import write_bytes, write_json, write_text
 from edgetraj.config import Config, config_from_json, save_config
-from edgetraj.data.dataset import Dataset, load_dataset
+from edgetraj.data.dataset import Dataset, check_finite, load_dataset
 from edgetraj.data.stops import stopping_windows
 from edgetraj.data.windows import Windows
 from edgetraj.errors import EdgetrajError
 from edgetraj.train.model import TrajectoryNet, build_model, count_parameters
+from edgetraj.train.run_folder import (
+    STATE,
+    RunFolder,
+    check_same_data,
+    data_identity,
+    open_run_folder,
+    read_state,
+    restore_rng,
+    rng_state,
+)
 
 METRICS_FIELDS = ("epoch", "train_loss", "val_loss", "val_ade_m", "lr", "seconds")
 
@@ -80,8 +93,24 @@ def batch_order(n_windows: int, batch_size: int, group: int, rng: np.random.Gene
 
 
 def _save_state_dict(sd: dict, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        save_file({k: v.contiguous() for k, v in sd.items()}, str(tmp))
+    """Write tensors as safetensors, atomically. Serialised in memory and written by Python,
+    so a full disk is an OSError naming `path` (safetensors' own writer raises a
+    SafetensorError that names nothing) and the file gets the usual permissions."""
+    data = save_tensors({k: v.contiguous() for k, v in sd.items()})
+    write_bytes(path, data)
+
+
+def _load_tensors(path: Path, what: str = "") -> dict:
+    """A safetensors file, or one line saying it is missing or damaged (`what`: why it was
+    needed, appended)."""
+    then = f"; {what}" if what else ""
+    if not path.is_file():
+        raise EdgetrajError(f"{path}: missing{then}")
+    try:
+        return load_file(str(path))
+    except Exception as e:  # safetensors raises its own error types for corrupt files
+        raise EdgetrajError(f"{path}: corrupt checkpoint, truncated or damaged "
+                            f"({str(e).splitlines()[0]}){then}") from None
 
 
 def _optimizer_to_tensors(opt: torch.optim.Optimizer) -> tuple[dict, dict]:
@@ -137,30 +166,41 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
           progress: bool = True, log=print, mine=()) -> dict:
     """Train a model on the recordings' train split; returns the run summary (run.json).
     `mine`: more recordings, of which only the zebra-approach windows are trained on
-    (edgetraj.data.dataset.zebra_approach)."""
-    out = Path(out)
-    cfg = _run_config(out, cfg, resume, log)
+    (edgetraj.data.dataset.zebra_approach). The run folder is resumable after every epoch,
+    or removed when this call fails before one ended (edgetraj.train.run_folder)."""
+    folder, cfg = open_run_folder(Path(out), cfg, resume, log)
+    try:
+        return _train(folder, data_paths, cfg, progress, log, mine)
+    except BaseException:
+        folder.discard_if_unfinished()
+        raise
+
+
+def _train(folder: RunFolder, data_paths, cfg: Config, progress: bool, log, mine) -> dict:
+    out = folder.path
     set_determinism(cfg.train.seed, cfg.train.threads)
     ds = load_dataset(data_paths, cfg.data, progress=progress, mine=mine)
     tr, va = ds.split("train"), ds.split("val")
     if len(tr) < 2 or len(va) < 1:
         raise EdgetrajError(f"too few windows to train: {len(tr)} train, {len(va)} val "
                             "(record more frames or lower data.n_past/horizon)")
+    for w in (tr, va):  # a NaN in would be a NaN loss out, and a run that learns nothing
+        check_finite(ds, w, odometry=cfg.model.odometry)
     model = build_model(cfg)
     _normalise_targets(model, tr, cfg)
     opt = make_optimizer(model, cfg)
-    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(cfg.train.seed)
     save_config(cfg, out / "config.json")
-    state = _resume_state(out, model, opt, log) if resume else _Progress()
+    state = _Progress()
+    if folder.resuming:
+        state = _resume_state(out, model, opt, rng, ds.sources, log,
+                              lambda: _epoch_batches(tr, cfg, rng))
     run = {
         "edgetraj_version": __version__, "torch_version": torch.__version__,
         "sources": ds.sources,
         "windows": {"train": len(tr), "val": len(va), "test": len(ds.split("test"))},
         "parameters": count_parameters(model),
     }
-    rng = np.random.default_rng(cfg.train.seed)
-    for _ in range(state.start_epoch - 1):  # keep the shuffle stream identical across a resume
-        _epoch_batches(tr, cfg, rng)
     # per-window loss weights (all 1 unless train.stop_weight says otherwise)
     weights = _stop_weights(tr, cfg.train.stop_weight).astype(np.float32)
     val_weights = _stop_weights(va, cfg.train.stop_weight)
@@ -170,12 +210,14 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
         lr = epoch_lr(cfg, epoch)
         train_loss = _train_epoch(model, opt, ds, tr, cfg, epoch, lr, rng, weights)
         val_loss, val_ade = _validate(model, ds, va, cfg.train.overshoot_weight, val_weights)
+        _check_losses(epoch, train_loss, val_loss, ds)
         state.rows.append({
             "epoch": epoch, "train_loss": f"{train_loss:.6f}", "val_loss": f"{val_loss:.6f}",
             "val_ade_m": f"{val_ade:.4f}", "lr": f"{lr:.3g}",
             "seconds": f"{time.perf_counter() - t0:.2f}"})
         _end_epoch(out, model, opt, state, epoch,
-                   val_ade if cfg.train.select == "val_ade" else val_loss)
+                   val_ade if cfg.train.select == "val_ade" else val_loss,
+                   {"rng": rng_state(rng), "data": data_identity(ds.sources)})
         if bar is not None:
             bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_loss:.3f}", ade=f"{val_ade:.2f}m")
         else:
@@ -190,19 +232,15 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
     return run
 
 
-def _run_config(out: Path, cfg: Config, resume: bool, log) -> Config:
-    """The config to train with: `cfg` into an empty folder, or the run's own on resume."""
-    if out.exists() and any(out.iterdir()) and not resume:
-        raise EdgetrajError(f"{out}: run folder is not empty (pass --resume to continue it, "
-                            "or choose another --out)")
-    if resume:
-        if not (out / "state.json").is_file():
-            raise EdgetrajError(f"{out}: nothing to resume (no state.json)")
-        saved = config_from_json(out / "config.json")
-        if saved.to_dict() != cfg.to_dict():
-            cfg = saved  # a resumed run continues with the config it started with
-            log(f"resuming with the run's own config ({out / 'config.json'})")
-    return cfg
+def _check_losses(epoch: int, train_loss: float, val_loss: float, ds: Dataset) -> None:
+    """A non-finite loss never recovers: stop with one line instead of a run that writes
+    no model and reports "train nan". The inputs were checked (check_finite), so this is
+    the optimisation diverging."""
+    for name, value in (("training", train_loss), ("validation", val_loss)):
+        if not math.isfinite(value):
+            tables = ", ".join(s["table"] for s in ds.sources)
+            raise EdgetrajError(f"epoch {epoch}: the {name} loss is {value} (not finite) on "
+                                f"{tables}: the optimisation diverged; lower train.lr")
 
 
 def _normalise_targets(model: TrajectoryNet, tr: Windows, cfg: Config) -> None:
@@ -218,13 +256,35 @@ def _normalise_targets(model: TrajectoryNet, tr: Windows, cfg: Config) -> None:
                                     torch.from_numpy(np.maximum(std, 1e-2)))
 
 
-def _resume_state(out: Path, model: TrajectoryNet, opt, log) -> _Progress:
-    """Load the last epoch's weights and optimizer state; where the run stands."""
-    st = json.loads((out / "state.json").read_text())
-    model.load_state_dict(load_file(str(out / "last.safetensors")))
-    _optimizer_from_tensors(opt, load_file(str(out / "optimizer.safetensors")), st["optimizer"])
-    state = _Progress(st["epoch"] + 1, st["best_val"], st["best_epoch"], st["stale"],
-                      list(csv.DictReader(io.StringIO((out / "metrics.csv").read_text()))))
+def _resume_state(out: Path, model: TrajectoryNet, opt, rng: np.random.Generator,
+                  sources: list[dict], log, replay_epoch) -> _Progress:
+    """Load the last finished epoch's weights, optimizer and random state into `model`,
+    `opt` and `rng` (refusing other data than the run's); where the run stands."""
+    st = read_state(out)
+    check_same_data(out, st, sources)
+    what = f"cannot resume from {out / STATE}"
+    try:
+        model.load_state_dict(_load_tensors(out / "last.safetensors", what))
+        _optimizer_from_tensors(opt, _load_tensors(out / "optimizer.safetensors", what),
+                                st["optimizer"])
+    except (RuntimeError, KeyError, ValueError, TypeError) as e:
+        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+        raise EdgetrajError(f"{out}: last.safetensors/optimizer.safetensors do not match the "
+                            f"run's config ({first}); {what}") from None
+    try:
+        rows = list(csv.DictReader(io.StringIO((out / "metrics.csv").read_text())))
+    except (OSError, UnicodeDecodeError):
+        raise EdgetrajError(f"{out / 'metrics.csv'}: missing or unreadable; {what}") from None
+    # rows past the state's epoch were written by an epoch that did not finish: redone now
+    rows = [r for r in rows if r.get("epoch", "").isdigit() and int(r["epoch"]) <= st["epoch"]]
+    if "rng" in st:
+        restore_rng(st["rng"], rng)
+    else:  # a state.json from before the random state was kept: replay the shuffles only
+        for _ in range(st["epoch"]):
+            replay_epoch()
+    best = st["best_val"]  # null in the JSON when no epoch had a finite score
+    state = _Progress(st["epoch"] + 1, float("inf") if best is None else float(best),
+                      st["best_epoch"], st["stale"], rows)
     log(f"resuming at epoch {state.start_epoch}")
     return state
 
@@ -299,20 +359,22 @@ def _validate(model: TrajectoryNet, ds: Dataset, va: Windows, overshoot_weight: 
 
 
 def _end_epoch(out: Path, model: TrajectoryNet, opt, state: _Progress, epoch: int,
-               score: float) -> None:
-    """Keep the best weights and write what a resume needs (metrics, last weights, state)."""
+               score: float, extra: dict) -> None:
+    """Keep the best weights and write what a resume needs: the weights, the optimizer and
+    metrics.csv first, state.json (with `extra`: the random state, the data) last, so that
+    the state a resume reads always has its files whole beside it."""
     if score < state.best_val - 1e-6:
         state.best_val, state.best_epoch, state.stale = score, epoch, 0
         _save_state_dict(model.state_dict(), out / "model.safetensors")
     else:
         state.stale += 1
-    _write_metrics(out / "metrics.csv", state.rows)
     _save_state_dict(model.state_dict(), out / "last.safetensors")
     tensors, meta = _optimizer_to_tensors(opt)
     _save_state_dict(tensors, out / "optimizer.safetensors")
-    write_json(out / "state.json", {"epoch": epoch, "best_val": state.best_val,
-                                    "best_epoch": state.best_epoch, "stale": state.stale,
-                                    "optimizer": meta})
+    _write_metrics(out / "metrics.csv", state.rows)
+    write_json(out / STATE, {"epoch": epoch, "best_val": state.best_val,
+                             "best_epoch": state.best_epoch, "stale": state.stale,
+                             "optimizer": meta} | extra)
 
 
 def window_losses(err_n, pred, target, overshoot_weight: float = 1.0):
@@ -353,10 +415,7 @@ def load_run(run: str | Path) -> tuple[TrajectoryNet, Config, dict]:
     weights = run / "model.safetensors"
     if not weights.is_file():
         raise EdgetrajError(f"{weights}: missing (the run has not finished an epoch)")
-    try:
-        sd = load_file(str(weights))
-    except Exception as e:  # safetensors raises its own error types for corrupt files
-        raise EdgetrajError(f"{weights}: corrupt checkpoint ({str(e).splitlines()[0]})") from None
+    sd = _load_tensors(weights)
     model = build_model(cfg)
     try:
         model.load_state_dict(sd)
@@ -367,5 +426,11 @@ def load_run(run: str | Path) -> tuple[TrajectoryNet, Config, dict]:
     model.eval()
     meta = {}
     if (run / "run.json").is_file():
-        meta = json.loads((run / "run.json").read_text())
+        try:
+            meta = json.loads((run / "run.json").read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise EdgetrajError(f"{run / 'run.json'}: corrupt or truncated "
+                                f"({getattr(e, 'msg', e)})") from None
+        if not isinstance(meta, dict):
+            raise EdgetrajError(f"{run / 'run.json'}: not a run summary (not a JSON object)")
     return model, cfg, meta
