@@ -537,3 +537,117 @@ def test_budget_path_never_imports_torch(tmp_path):
             "assert 'onnxruntime' not in sys.modules, 'onnxruntime imported'")
     with warnings.catch_warnings():
         subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+# --- sparse initializers and tensors inside attributes (control-flow bodies) -----------------
+
+def _sparse_matmul_model(path: Path, location: str | None = None) -> Path:
+    """x (1, 2) @ w (2, 4), w a sparse initializer of 2 non-zeros (checker- and ORT-valid);
+    with `location`, its values live in that external file."""
+    import onnx
+
+    values = numpy_helper.from_array(np.array([1.0, 2.0], np.float32), "w")
+    if location is not None:
+        values.ClearField("raw_data")
+        values.data_location = TensorProto.EXTERNAL
+        for k, v in (("location", location), ("offset", "0"), ("length", "8")):
+            entry = values.external_data.add()
+            entry.key, entry.value = k, v
+    sparse = helper.make_sparse_tensor(values, numpy_helper.from_array(
+        np.array([0, 5], np.int64), "w_idx"), [2, 4])
+    graph = helper.make_graph([helper.make_node("MatMul", ["x", "w"], ["y"])], "g",
+                              [helper.make_tensor_value_info("x", F, [1, 2])],
+                              [helper.make_tensor_value_info("y", F, [1, 4])],
+                              sparse_initializer=[sparse])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    path.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(model, str(path))
+    return path
+
+
+def test_sparse_initializer_is_counted_as_the_dense_tensor_a_runtime_holds(tmp_path):
+    import onnxruntime as ort
+
+    path = _sparse_matmul_model(tmp_path / "sparse.onnx")
+    y = ort.InferenceSession(str(path)).run(None, {"x": np.ones((1, 2), np.float32)})[0]
+    assert y.tolist() == [[1.0, 2.0, 0.0, 0.0]]  # a valid model ORT runs
+    c = count_model(path)
+    assert c.total_macs == 2 * 4 and c.params == 8
+    r = CliRunner().invoke(cli, ["budget", "--model", str(path), "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["total_macs"] == 8
+
+
+@pytest.mark.parametrize("location, message", [
+    ("../secret.bin", "outside the model's folder"),
+    ("/etc/passwd", "absolute"),
+    ("missing.bin", "missing"),
+])
+def test_sparse_initializer_external_data_is_checked(tmp_path, location, message):
+    (tmp_path / "secret.bin").write_bytes(b"\0" * 8)
+    path = _sparse_matmul_model(tmp_path / "models" / "m.onnx", location)
+    r = CliRunner().invoke(cli, ["budget", "--model", str(path)])
+    assert r.exit_code == 2 and message in r.stderr and "Traceback" not in r.output, r.output
+
+
+def test_sparse_initializer_inside_the_folder_is_read(tmp_path):
+    path = _sparse_matmul_model(tmp_path / "models" / "m.onnx", "w.bin")
+    (path.parent / "w.bin").write_bytes(np.array([1.0, 2.0], np.float32).tobytes())
+    assert count_model(path).total_macs == 8
+
+
+def _external_tensor(name: str, location: str) -> TensorProto:
+    t = TensorProto(name=name, data_type=F, dims=[4])
+    t.data_location = TensorProto.EXTERNAL
+    for k, v in (("location", location), ("offset", "0"), ("length", "16")):
+        entry = t.external_data.add()
+        entry.key, entry.value = k, v
+    return t
+
+
+def _if_model(path: Path, then_const: helper.AttributeProto | None = None,
+              attr_field: str = "value") -> Path:
+    """An If whose branches are Constants: the then-branch's tensor is given (external
+    data, say) in attribute `attr_field` (value, sparse_value)."""
+    def branch(name, attrs):
+        return helper.make_graph([helper.make_node("Constant", [], [f"{name}_out"], **attrs)],
+                                 name, [], [helper.make_tensor_value_info(f"{name}_out", F,
+                                                                          [4])])
+    const = numpy_helper.from_array(np.zeros(4, np.float32), "c")
+    then = branch("then", {attr_field: then_const} if then_const is not None
+                  else {"value": const})
+    other = branch("else", {"value": const})
+    node = helper.make_node("If", ["cond"], ["y"], then_branch=then, else_branch=other)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return _save(path, [node], [helper.make_tensor_value_info("cond", TensorProto.BOOL, [])],
+                 [helper.make_tensor_value_info("y", F, [4])])
+
+
+@pytest.mark.parametrize("attr_field", ["value", "sparse_value"])
+@pytest.mark.parametrize("location, message", [
+    ("../../secret.bin", "outside the model's folder"),
+    ("/etc/passwd", "absolute"),
+])
+def test_external_data_inside_control_flow_bodies_is_checked(tmp_path, attr_field, location,
+                                                              message):
+    (tmp_path / "secret.bin").write_bytes(b"\0" * 16)
+    tensor = _external_tensor("c", location)
+    if attr_field == "sparse_value":
+        tensor = helper.make_sparse_tensor(tensor, numpy_helper.from_array(
+            np.arange(4, dtype=np.int64), "c_idx"), [4])
+    path = _if_model(tmp_path / "models" / "sub" / "if.onnx", tensor, attr_field)
+    r = CliRunner().invoke(cli, ["budget", "--model", str(path)])
+    assert r.exit_code == 2 and message in r.stderr and "Traceback" not in r.output, r.output
+
+
+def test_tensors_in_an_attribute_of_an_undeclared_type_are_checked_too(tmp_path):
+    # a file may fill the `tensors` field of an attribute whose type says INT: a reader that
+    # trusts the type would skip it, a runtime may not
+    attr = helper.make_attribute("value_int", 1)
+    attr.tensors.append(_external_tensor("c", "/etc/passwd"))
+    node = helper.make_node("Constant", [], ["y"])
+    node.attribute.append(attr)
+    path = _save(tmp_path / "c.onnx", [node], [], [helper.make_tensor_value_info("y", F, [])])
+    with pytest.raises(EdgetrajError, match="absolute"):
+        count_model(path)
