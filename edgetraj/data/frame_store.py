@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from edgetraj.data.frames import cache_dir, preprocess_frame, read_frame
+from edgetraj.data.frames import cache_dir, decode_frame, preprocess_frame, read_frame
 from edgetraj.errors import EdgetrajError
 
 STORE_VERSION = "store-v2"  # bump when the file layout or the sidecar changes
@@ -111,8 +111,12 @@ def _decode_into(out: np.ndarray, rec, width: int, height: int, progress: bool) 
         from tqdm import tqdm
 
         idx = tqdm(idx, desc=f"frames {rec.root.name}", unit="frame", leave=False)
+    first = None
     for i in idx:
-        out[i] = read_frame(rec.image_path(i), width, height, row=i)
+        if first is None:
+            img = decode_frame(rec.image_path(i), row=i)
+            first = (img.shape[1], img.shape[0])
+        out[i] = read_frame(rec.image_path(i), width, height, row=i, first_size=first)
 
 
 def _build(rec, width: int, height: int, npy: Path, meta: Path, key: str,

@@ -2,7 +2,9 @@
 
 `preprocess_frame` is the one definition of what the model sees; training, export calibration
 and the torch-free runtime all call it, so a deployed model gets exactly the pixels it was
-trained on. Resizing uses INTER_AREA (the right filter for a 6x downscale: it averages instead
+trained on. One rule for the camera's frames everywhere (train, export, predict): any 4:3
+size is accepted and resized here (`check_frame_size`), and all frames of one recording
+must share one size (`decode_frame` callers compare against the first). Resizing uses INTER_AREA (the right filter for a 6x downscale: it averages instead
 of aliasing thin lane markings away).
 
 A recording's frames are decoded once into the frame store (edgetraj.data.frame_store: one
@@ -28,15 +30,29 @@ def preprocess_frame(bgr: np.ndarray, width: int, height: int, source: str = "fr
         raise EdgetrajError(f"{source}: expected a uint8 image array")
     if bgr.ndim != 3 or bgr.shape[2] != 3:
         raise EdgetrajError(f"{source}: expected 3 colour channels, got shape {bgr.shape}")
-    if bgr.shape[1] * 3 != bgr.shape[0] * 4:
-        raise EdgetrajError(
-            f"{source}: {bgr.shape[1]}x{bgr.shape[0]} is not 4:3 (the paper's camera is 800x600)")
+    check_frame_size(bgr.shape[1], bgr.shape[0], source)
     if bgr.shape[:2] != (height, width):
         bgr = cv2.resize(bgr, (width, height), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
-def read_frame(path: Path, width: int, height: int, row: int | None = None) -> np.ndarray:
+def check_frame_size(width: int, height: int, source: str = "frame") -> None:
+    """The camera-frame rule: any 4:3 size (the paper's camera is 800x600)."""
+    if width * 3 != height * 4 or width < 4:
+        raise EdgetrajError(f"{source}: {width}x{height} is not 4:3 (the paper's camera is "
+                            "800x600; any 4:3 size is resized to the model's)")
+
+
+def check_same_size(img: np.ndarray, first: tuple[int, int], source: str) -> None:
+    """All frames of a recording share one size: `first` is the (width, height) of its first."""
+    if (img.shape[1], img.shape[0]) != tuple(first):
+        raise EdgetrajError(f"{source}: frame is {img.shape[1]}x{img.shape[0]}, the "
+                            f"recording's first frame {first[0]}x{first[1]} (all frames of a "
+                            "recording must be one size)")
+
+
+def decode_frame(path: Path, row: int | None = None) -> np.ndarray:
+    """An image file as OpenCV BGR uint8, or one line naming the file and row."""
     import cv2
 
     where = f"{path}" + (f" (row {row})" if row is not None else "")
@@ -45,6 +61,17 @@ def read_frame(path: Path, width: int, height: int, row: int | None = None) -> n
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise EdgetrajError(f"{where}: cannot decode image (corrupt or not an image)")
+    return img
+
+
+def read_frame(path: Path, width: int, height: int, row: int | None = None,
+               first_size: tuple[int, int] | None = None) -> np.ndarray:
+    """An image file as the model sees it; `first_size`: the recording's first frame's
+    (width, height), which this one must match."""
+    img = decode_frame(path, row)
+    where = f"{path}" + (f" (row {row})" if row is not None else "")
+    if first_size is not None:
+        check_same_size(img, first_size, where)
     return preprocess_frame(img, width, height, where)
 
 

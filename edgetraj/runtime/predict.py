@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edgetraj.data.frames import check_same_size, decode_frame
 from edgetraj.data.recording import Recording, load_recording
 from edgetraj.data.windows import interpolate_track, to_ego, yaw_rate_from_heading
 from edgetraj.errors import EdgetrajError
@@ -88,7 +89,8 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
         raise EdgetrajError(f"{rec.image_path(missing[0])} (row {missing[0]}): image not found"
                             + (f" ({len(missing)} of {len(rec)} images missing)"
                                if len(missing) > 1 else ""))
-    p = Predictor(model, threads=threads)
+    # any 4:3 frame, resized as in training (edgetraj.data.frames: one rule everywhere)
+    p = Predictor(model, threads=threads, source_size=None)
     ahead_m = recording_camera_ahead_m(rec.root)  # where the camera was, for the drawings
     # the model's camera (a streaming pair: the encoder's, which sees the frames; 0 for
     # files exported before the key existed)
@@ -102,6 +104,8 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
                             f"{p.n_past} past frames")
     truth, has_truth = future_truth(rec, p.horizon, p.dt)
     odometry = recording_odometry(rec)
+    if p.uses_odometry:
+        _check_odometry(rec, odometry)
     t0 = float(rec.t[0])
     if fps is None:  # real time: one video frame per recorded frame at its median spacing
         fps = 1.0 / float(np.median(np.diff(rec.t))) if len(rec) > 1 else 1.0
@@ -115,10 +119,11 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
             # The container is chosen from the file name, so write under the final name in
             # the temporary folder (the whole folder is renamed into place at the end).
             writer_path = tmp / VIDEO_NAME
+        first_size = None
         for i in range(len(rec)):
-            img = cv2.imread(str(rec.image_path(i)), cv2.IMREAD_COLOR)
-            if img is None:
-                raise EdgetrajError(f"{rec.image_path(i)} (row {i}): cannot decode image")
+            img = decode_frame(rec.image_path(i), row=i)
+            first_size = first_size or (img.shape[1], img.shape[0])
+            check_same_size(img, first_size, f"{rec.image_path(i)} (row {i})")
             pred = p.push(img, float(rec.t[i]), odometry[i],
                           source=f"{rec.image_path(i)} (row {i})")
             if progress is not None:
@@ -184,6 +189,16 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
                 lines.append(f"{r['frame']},{r['row']},{r['t_s']},{off:g},{x},{y},{xt},{yt}")
         write_text(tmp / "predictions.csv", "\n".join(lines) + "\n")
     return result
+
+
+def _check_odometry(rec: Recording, odometry: np.ndarray) -> None:
+    """A model that reads odometry needs it finite on every row: name the first that is not."""
+    bad = np.argwhere(~np.isfinite(odometry))
+    if len(bad):
+        row, k = (int(v) for v in bad[0])
+        what = "speed_vehicle" if k == 0 else "the yaw rate (from yaw_deg or the positions)"
+        raise EdgetrajError(f"{rec.table_path} row {row}: {what} is not finite, and the model "
+                            "reads odometry (fix the row, or use a model without odometry)")
 
 
 def format_result(r: dict) -> str:

@@ -191,9 +191,12 @@ class Predictor:
             raise EdgetrajError(f"{where}: this model uses odometry: pass [speed m/s, yaw rate "
                                 "rad/s] per frame")
         odo = np.asarray(odometry, dtype=np.float32)
-        if odo.shape != (n, 2) or not np.all(np.isfinite(odo)):
-            raise EdgetrajError(f"{where}: odometry must be {n}x2 finite [speed m/s, yaw rate "
+        if odo.shape != (n, 2):
+            raise EdgetrajError(f"{where}: odometry must be {n}x2 [speed m/s, yaw rate "
                                 f"rad/s], got shape {odo.shape}")
+        if not np.all(np.isfinite(odo)):
+            raise EdgetrajError(f"{where}: odometry is not finite ({odo.tolist()} [speed m/s, "
+                                "yaw rate rad/s])")
         return odo
 
     @staticmethod
@@ -257,7 +260,7 @@ class Predictor:
         if timestamp is not None:
             t = float(timestamp)
             if not np.isfinite(t):
-                raise EdgetrajError(f"{where}: timestamp {timestamp!r} is not finite")
+                raise EdgetrajError(f"{where}: timestamp {t} is not finite")
             if self._last_t is not None and not t > self._last_t:
                 raise EdgetrajError(f"{where}: timestamp {t!r} is not after the previous frame's "
                                     f"{self._last_t!r} (frame out of order; reset() for a new "
