@@ -80,6 +80,37 @@ def check_finite(ds: Dataset, w: Windows, odometry: bool) -> None:
                             "fix the row, or train without odometry")
 
 
+def run_recordings(run_dir: str | Path, run_meta: dict, say=None) -> tuple[list[Path], list[Path]]:
+    """The tables a run was trained on (run.json's `sources`), each checked: the --data
+    tables and the mined ones. A table no longer at its path but found where it sits from
+    the run folder (`table_from_run`: the project moved as a whole) is used, with a note;
+    else one line names the path stored and where it was looked for."""
+    run_json = Path(run_dir) / "run.json"
+    sources = run_meta.get("sources") or []
+    if not sources:
+        raise EdgetrajError(f"{run_json}: no data sources recorded; pass --calib-data REC")
+    found = []
+    for s in sources:
+        stored = Path(s["table"])
+        expected = stored if stored.is_absolute() else Path.cwd() / stored
+        beside_run = (Path(run_dir) / s["table_from_run"]).resolve() \
+            if s.get("table_from_run") else None
+        here = expected if expected.is_file() or beside_run is None else beside_run
+        if not here.is_file():
+            looked = [str(p) for p in (expected.resolve(), beside_run) if p is not None]
+            how = "" if stored.is_absolute() else " (relative, as given when training)"
+            raise EdgetrajError(f"{run_json}: the run's recording {stored}{how} has moved or "
+                                f"is gone: not at {' nor '.join(dict.fromkeys(looked))}; pass "
+                                "--calib-data REC")
+        if s.get("sha256") and table_hash(here) != s["sha256"]:
+            raise EdgetrajError(f"{here}: changed since the run was trained (its sha256 is not "
+                                f"the one in {run_json}); pass --calib-data REC")
+        if here != expected and say is not None:
+            say(f"{stored}: moved; using {here} (found from the run folder, same sha256)")
+        found.append((here, bool(s.get("mined"))))
+    return [p for p, mined in found if not mined], [p for p, mined in found if mined]
+
+
 def zebra_approach(w: Windows) -> np.ndarray:
     """Mask of the windows a mined drive contributes: the ego moves at the last frame, and a
     pedestrian is on a crossing ahead or the ego stops within the horizon. The look-alikes

@@ -7,7 +7,9 @@ Data flow: network.build_network (netconvert) -> demand.write_demand -> traffic.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import shutil
 import tempfile
 import time
 from collections import Counter
@@ -18,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from edgetraj.atomic import atomic_directory, write_json
+from edgetraj.atomic import atomic_directory, temp_directory, write_json
 from edgetraj.data.recording import write_recording
 from edgetraj.errors import EdgetrajError
 from edgetraj.sim import bev_renderer, demand, levels, sensors, tags, traffic
@@ -62,9 +64,7 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
                                        camera_ahead_m, network, osm)
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
-    with atomic_directory(out, overwrite=overwrite) as tmp, \
-            tempfile.TemporaryDirectory(prefix="edgetraj-sim-") as work:
-        work = Path(work)
+    with atomic_directory(out, overwrite=overwrite) as tmp, _work_directory() as work:
         info = netmod.build_network(work, name=network, osm=osm)
         routes = demand.write_demand(info, lvl, seed, (n_frames - 1) * frame_interval, work)
         cfg = traffic.TrafficConfig(
@@ -100,6 +100,17 @@ def simulate(out: str | Path, level: int | Level = 1, seed: int = 0, frames: int
     timings["total_s"] = time.perf_counter() - t_start
     return summary | {"out": str(out), "timings": timings,
                       "pass_events": run.summary.get("pass_events", [])}
+
+
+@contextlib.contextmanager
+def _work_directory():
+    """SUMO's network and route files, in the system's temporary folder under edgetraj's
+    temporary naming (edgetraj.atomic): a killed simulate's folder is swept by the next."""
+    work = temp_directory(Path(tempfile.gettempdir()) / "edgetraj-sim")
+    try:
+        yield work
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def _check_arguments(n_frames: int, frames, frame_interval: float, image_size,

@@ -16,6 +16,7 @@ import csv
 import io
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -197,7 +198,9 @@ def _train(folder: RunFolder, data_paths, cfg: Config, progress: bool, log, mine
                               lambda: _epoch_batches(tr, cfg, rng))
     run = {
         "edgetraj_version": __version__, "torch_version": torch.__version__,
-        "sources": ds.sources,
+        # where each table sits from the run folder too: found again if both moved together
+        "sources": [s | {"table_from_run": os.path.relpath(s["table"], out.resolve())}
+                    for s in ds.sources],
         "windows": {"train": len(tr), "val": len(va), "test": len(ds.split("test"))},
         "parameters": count_parameters(model),
     }
