@@ -175,7 +175,12 @@ def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterat
         raise EdgetrajError(f"{path}: folder is not empty (pass --overwrite to replace it)")
     tmp = temp_directory(path)
     try:
-        yield tmp
+        try:
+            yield tmp
+        except OSError as e:  # a full disk while building: name the folder the user gave
+            if e.filename is None or str(e.filename).startswith(str(tmp)):
+                raise OSError(e.errno, e.strerror, str(path)) from None
+            raise
         if path.exists():
             old = path.with_name(f".{path.name}.old-{os.getpid()}")
             os.replace(path, old)

@@ -11,12 +11,14 @@ code we would write; it is only in the `report` extra, never on the runtime path
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
 
 from edgetraj.atomic import atomic_path, write_json, write_text
 from edgetraj.data.stops import stopping_windows
+from edgetraj.errors import EdgetrajError
 from edgetraj.eval.baselines import all_baselines
 from edgetraj.eval.safety import safety_report
 
@@ -163,6 +165,18 @@ def write_report(ds, w, pred: np.ndarray, rec, out: Path, header: dict,
     dataset `ds`; `rec` is the first recording (its speed trace); `header` ({"run", "data"})
     opens the report. Writes safety.json/.md and the figures into `out`."""
     out = Path(out)  # created by the first (atomic) write, after every input has loaded
+    if out.exists() and not out.is_dir():
+        raise EdgetrajError(f"{out}: exists and is not a folder (choose another --out)")
+    created = not out.exists()
+    try:
+        return _write_report(ds, w, pred, rec, out, header, int8_pred)
+    except BaseException:
+        if created:  # a report that could not be finished leaves no half of itself
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+
+
+def _write_report(ds, w, pred, rec, out: Path, header: dict, int8_pred) -> dict:
     base = all_baselines(w)
     rep = header | {"test_windows": len(w),
            "fp32": safety_report(pred, w, base)}

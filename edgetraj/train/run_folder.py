@@ -145,8 +145,8 @@ def read_state(out: Path) -> dict:
 
 
 def data_identity(sources: list[dict]) -> list[dict]:
-    """What must not change across a resume: each recording's table content and role (its
-    path may: a moved recording is the same data)."""
+    """What must not change across a resume: each recording (its table's path and content:
+    the hash alone does not see the frames) and its role."""
     return [{"table": s["table"], "sha256": s["sha256"], "mined": bool(s.get("mined"))}
             for s in sources]
 
@@ -162,7 +162,13 @@ def check_same_data(out: Path, st: dict, sources: list[dict]) -> None:
     if saved is None:
         return
     now = data_identity(sources)
-    if [(s["sha256"], s["mined"]) for s in saved] != [(s["sha256"], s["mined"]) for s in now]:
+
+    def same(a: dict, b: dict) -> bool:  # a relative path (older runs) cannot be compared
+        paths_known = Path(a["table"]).is_absolute() and Path(b["table"]).is_absolute()
+        return (a["sha256"], a["mined"]) == (b["sha256"], b["mined"]) and (
+            not paths_known or Path(a["table"]) == Path(b["table"]))
+
+    if len(saved) != len(now) or not all(same(a, b) for a, b in zip(saved, now, strict=True)):
         raise EdgetrajError(
             f"{out}: --resume with other --data ({', '.join(s['table'] for s in now)}) than "
             f"the run was trained on ({', '.join(str(s['table']) for s in saved)}); give the "
