@@ -1,6 +1,11 @@
 import csv
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -70,16 +75,90 @@ def test_resume_continues_where_it_stopped(synthetic_recording, tmp_path):
     full, part = tmp_path / "full", tmp_path / "part"
     train_tiny(synthetic_recording, full, "train.epochs=3")
     train_tiny(synthetic_recording, part, "train.epochs=2")
-    # continue the 2-epoch run up to 3 epochs with the same stream of batches (not the
-    # same dropout masks: torch's generator restarts from the seed, hence the tolerance)
+    # continue the 2-epoch run up to 3 epochs: the random state (shuffle, dropout) is
+    # restored with the epoch, so the third epoch is the uninterrupted run's, bit for bit
     cfg = json.loads((part / "config.json").read_text())
     cfg["train"]["epochs"] = 3
     (part / "config.json").write_text(json.dumps(cfg))
     train_tiny(synthetic_recording, part, "train.epochs=3", resume=True)
-    vf = [float(r["val_loss"]) for r in _metrics(full)]
-    vp = [float(r["val_loss"]) for r in _metrics(part)]
-    assert len(vp) == 3
-    np.testing.assert_allclose(vp, vf, rtol=1e-3)
+    assert _without_seconds(_metrics(part)) == _without_seconds(_metrics(full))
+    assert (part / "model.safetensors").read_bytes() == (full / "model.safetensors").read_bytes()
+
+
+# A training process that kills itself: SIGKILL (or SIGINT, ctrl-C) after `calls` batches.
+_KILLER = """
+import os, signal, sys
+import edgetraj.train.loop as loop
+from edgetraj.cli import main
+calls, sig = int(sys.argv[1]), getattr(signal, sys.argv[2])
+original, seen = loop.batch_loss, [0]
+def batch_loss(*a, **k):
+    seen[0] += 1
+    if seen[0] > calls:
+        os.kill(os.getpid(), sig)
+    return original(*a, **k)
+loop.batch_loss = batch_loss
+sys.argv = ["edgetraj"] + sys.argv[3:]
+main()
+"""
+
+
+def _train_cli_args(data, out, *extra: str) -> list[str]:
+    return (["train", "--data", str(data), "--out", str(out), "--quiet"]
+            + [a for o in TINY_OVERRIDES + list(extra) for a in ("--set", o)])
+
+
+def _killed_train(calls: int, sig: str, args: list[str]) -> subprocess.CompletedProcess:
+    env = os.environ | {"PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    return subprocess.run([sys.executable, "-c", _KILLER, str(calls), sig, *args], env=env,
+                          capture_output=True, text=True, timeout=600)
+
+
+def test_a_run_killed_mid_epoch_and_resumed_equals_the_uninterrupted_run(synthetic_recording,
+                                                                         tmp_path):
+    """SIGKILL in the middle of epoch 2 (augmentation and dropout on: every random draw
+    counts), then --resume: the same weights and metrics as a run never interrupted."""
+    extra = ("train.epochs=3", "train.augment_shift_px=2", "train.batch_size=8")
+    full, part = tmp_path / "full", tmp_path / "part"
+    train_tiny(synthetic_recording, full, *extra)
+    batches = len(_epoch_batches_of(synthetic_recording, extra))
+    r = _killed_train(batches + batches // 2, "SIGKILL", _train_cli_args(synthetic_recording,
+                                                                         part, *extra))
+    assert r.returncode == -signal.SIGKILL, r.stderr
+    assert json.loads((part / "state.json").read_text())["epoch"] == 1
+    res = CliRunner().invoke(cli, _train_cli_args(synthetic_recording, part, *extra)
+                             + ["--resume"])
+    assert res.exit_code == 0, res.output
+    assert _without_seconds(_metrics(part)) == _without_seconds(_metrics(full))
+    for name in ("model.safetensors", "last.safetensors", "optimizer.safetensors"):
+        assert (part / name).read_bytes() == (full / name).read_bytes(), name
+    assert sorted(p.name for p in part.iterdir()) == sorted(p.name for p in full.iterdir())
+
+
+def _epoch_batches_of(data, extra) -> list:
+    from edgetraj.train.loop import _epoch_batches
+
+    cfg = tiny_config(*extra)
+    tr = load_dataset([data], cfg.data, with_frames=False).split("train")
+    return [b for b in _epoch_batches(tr, cfg, np.random.default_rng(0)) if len(b) >= 2]
+
+
+@pytest.mark.parametrize("sig, code", [("SIGKILL", -signal.SIGKILL), ("SIGINT", 130)])
+def test_a_run_killed_in_epoch_1_can_simply_be_run_again(synthetic_recording, tmp_path, sig,
+                                                         code):
+    """Killed before its first epoch ended: ctrl-C removes the folder it made; SIGKILL
+    leaves only config.json, and the same command (no --resume, no deleting) starts over."""
+    run = tmp_path / "run"
+    r = _killed_train(0, sig, _train_cli_args(synthetic_recording, run, "train.epochs=1"))
+    assert r.returncode == code, r.stderr
+    if sig == "SIGINT":
+        assert "edgetraj: interrupted" in r.stderr and "Traceback" not in r.stderr
+        assert not run.exists()
+    else:
+        assert [p.name for p in run.iterdir()] == ["config.json"]
+    res = CliRunner().invoke(cli, _train_cli_args(synthetic_recording, run, "train.epochs=1"))
+    assert res.exit_code == 0, res.output
+    assert not [p for p in run.iterdir() if p.name.startswith(".")]  # no temporary litter
 
 
 def test_refuses_to_overwrite_a_run(trained_run, synthetic_recording):
