@@ -26,9 +26,7 @@ import warnings
 from collections.abc import Mapping
 from pathlib import Path
 
-import onnx
-import onnx.inliner
-
+from edgetraj.budget import onnx_light as onnx  # not `import onnx`: start-up (onnx_light)
 from edgetraj.budget.costs import CONVENTION, Cost, Count, NodeCount
 from edgetraj.budget.graph import FLOATS, Ctx, Graph, ShapeUnknown, itemsize
 from edgetraj.budget.handlers import CANONICAL, HANDLERS, Handler, check_handlers

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import math
 
-import onnx
-from onnx import TensorProto, helper
+from edgetraj.budget import onnx_light as onnx  # not `import onnx`: start-up (onnx_light)
+from edgetraj.budget.onnx_light import TensorProto, helper
 
 _EIGHT_BIT = (TensorProto.INT8, TensorProto.UINT8)
 FLOATS = (TensorProto.FLOAT, TensorProto.FLOAT16, TensorProto.BFLOAT16, TensorProto.DOUBLE)

@@ -20,9 +20,8 @@ from __future__ import annotations
 import os
 from pathlib import Path, PureWindowsPath
 
-import onnx
-from onnx import TensorProto
-
+from edgetraj.budget import onnx_light as onnx  # not `import onnx`: start-up (onnx_light)
+from edgetraj.budget.onnx_light import TensorProto
 from edgetraj.errors import EdgetrajError
 
 DEFAULT_MAX_BYTES = 2 * 1024**3  # protobuf cannot hold more than 2 GiB in one message anyway
@@ -145,7 +144,8 @@ def _densify_sparse_initializers(path: Path, graph: onnx.GraphProto, max_bytes: 
     if not graph.sparse_initializer:
         return
     import numpy as np
-    from onnx import numpy_helper
+
+    from edgetraj.budget.onnx_light import numpy_helper
 
     for sp in graph.sparse_initializer:
         name, dims = sp.values.name, [int(d) for d in sp.dims]

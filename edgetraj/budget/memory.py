@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import math
 
-import onnx
-from onnx import TensorProto
-
+from edgetraj.budget import onnx_light as onnx  # not `import onnx`: start-up (onnx_light)
 from edgetraj.budget.graph import DTYPE_NAMES, Graph, itemsize
+from edgetraj.budget.onnx_light import TensorProto
 from edgetraj.budget.shapes import tensor_dims
 
 # ops whose output is the input's buffer under another shape

@@ -16,9 +16,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import onnx
-from onnx import TensorProto, helper
 
+from edgetraj.budget import onnx_light as onnx  # not `import onnx`: start-up (onnx_light)
+from edgetraj.budget.onnx_light import TensorProto, helper, numpy_helper
 from edgetraj.errors import EdgetrajError
 
 _SMALL_CONST_ELEMENTS = 4096
@@ -173,9 +173,6 @@ _VALUE_LIMIT = 1024
 
 
 def _fold_shape_values(light: onnx.ModelProto, shapes: dict) -> bool:
-    from onnx import numpy_helper
-    from onnx.reference import ReferenceEvaluator
-
     g = light.graph
     values = {t.name: numpy_helper.to_array(t) for t in g.initializer
               if math.prod(t.dims) <= _VALUE_LIMIT and t.data_type in (
@@ -198,6 +195,9 @@ def _fold_shape_values(light: onnx.ModelProto, shapes: dict) -> bool:
                     val = np.array(math.prod(dims), np.int64)
             elif node.op_type in _VALUE_OPS and len(node.output) == 1 and all(
                     (not i) or i in values for i in node.input):
+                # the whole of onnx (1 s of imports), only for a chain inference missed
+                from onnx.reference import ReferenceEvaluator
+
                 model = helper.make_model(
                     helper.make_graph([node], "v", [], [helper.make_tensor_value_info(
                         node.output[0], TensorProto.UNDEFINED, None)]),
