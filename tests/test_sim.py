@@ -409,3 +409,36 @@ def test_osm_traffic_lights_are_simulated_and_drawn(tmp_path):
                 shown.add(k)
     assert {0, 2} <= shown  # red and green stop-line bars appear
 
+
+
+# --- held-out real maps: OSM extracts and city networks that ship with SUMO ----------------
+
+def _sumo_map(relative: str) -> Path:
+    import sumo
+
+    path = Path(sumo.SUMO_HOME) / "tools" / "game" / relative
+    if not path.is_file():
+        pytest.skip(f"{path}: not in this SUMO wheel")
+    return path
+
+
+@pytest.mark.parametrize("level", [1, 2])
+@pytest.mark.parametrize("relative, frames", [
+    ("racing/spreewaldring.osm", 300),   # an OSM extract: the ego stood 201 of 300 frames
+    ("DRT/osm.net.xml", 120),            # SUMO networks imported from OSM: cities
+    ("fkk_in/ingolstadt.net.xml.gz", 120),
+    ("bs3d/bs.net.xml", 120),
+])
+def test_the_ego_drives_on_real_maps_for_most_of_the_frames(tmp_path, relative, frames, level):
+    """A dead end at a map's border (no turnaround: the queue behind waited for ever), a
+    route into a road that ends (the ego left the simulation), a jam the ego cannot leave:
+    on each real map, Level 1 and 2, the ego moves in most frames and the drive is usable."""
+    out = tmp_path / "rec"
+    summary = simulate(out, level=level, seed=3, frames=frames, image_size=SMALL,
+                       osm=_sumo_map(relative), road_texture=False)
+    rec = load_recording(out)
+    speed = np.hypot(*np.diff(rec.map_xy, axis=0).T) / np.diff(rec.t)
+    assert np.mean(speed > 0.1) > 0.75, (relative, summary["traffic"])
+    report = inspect_recording(out, quick=True)
+    assert report["usable"], report["fatal"]
+    assert summary["network"] == Path(relative).name.split(".")[0]

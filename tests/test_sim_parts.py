@@ -145,3 +145,128 @@ def test_renderer_maps_the_world_exactly_as_the_camera_model(ring_map, heading_d
     assert len(eu) > 500
     assert eu.mean() == pytest.approx(400 - ahead * px_per_m_at_height(EGO_HEIGHT_M), abs=3)
     assert ev.mean() == pytest.approx(300, abs=3)
+
+
+# --- jams on imported maps (traffic._unjam_ego) and the ego's reachable core --------------
+
+class _FakeTraci:
+    """What _unjam_ego asks of libsumo: the ego waits `wait` s behind `queue`, a light ahead
+    is `light` ('' for none); removals and retargets are recorded."""
+
+    class TraCIException(Exception):
+        pass
+
+    def __init__(self, wait: float, queue: dict[str, float], light: str = ""):
+        outer = self
+        self.removed, self.targets = [], []
+        order = ["ego", *queue]
+        waits = {"ego": wait, **queue}
+
+        class Vehicle:
+            def getWaitingTime(self, v):
+                return waits[v]
+
+            def getNextTLS(self, v):
+                return [("tls", 0, 10.0, light)] if light else []
+
+            def getRoute(self, v):
+                return ("a", "b", "c")
+
+            def getRouteIndex(self, v):
+                return 0
+
+            def getLeader(self, v, dist):
+                i = order.index(v)
+                return (order[i + 1], 1.0) if i + 1 < len(order) else None
+
+            def getPosition(self, v):
+                return (float(order.index(v)) * 8.0, 0.0)
+
+            def getIDList(self):
+                return list(order)
+
+            def getRoadID(self, v):
+                return "a"
+
+            def remove(self, v):
+                outer.removed.append(v)
+
+            def changeTarget(self, v, goal):
+                outer.targets.append(goal)
+
+        class Person:
+            def getIDList(self):
+                return []
+
+        class Simulation:
+            def getTime(self):
+                return 100.0
+
+        self.vehicle, self.person, self.simulation = Vehicle(), Person(), Simulation()
+
+
+def _unjam(fake):
+    from edgetraj.sim import traffic
+
+    cfg = traffic.TrafficConfig("n", "r", 0, 10, 5, 0.0, osm=True, ego_targets=["x", "y"])
+    counts = traffic._Counts()
+    traffic._unjam_ego(fake, cfg, np.random.default_rng(0), {}, counts)
+    return counts
+
+
+def test_an_ego_standing_in_a_jam_has_the_queue_taken_out_and_is_sent_elsewhere():
+    fake = _FakeTraci(wait=25.0, queue={"f1": 30.0, "f2": 40.0, "f3": 2.0})
+    counts = _unjam(fake)
+    assert fake.removed == ["f1", "f2"]  # f3 moves: not part of the jam
+    assert fake.targets and counts.jams == 1 and counts.jam_removed == 2
+
+
+@pytest.mark.parametrize("wait, light, acts", [
+    (10.0, "", False),   # a short stand is traffic
+    (25.0, "r", False),  # waiting at a red light
+    (95.0, "r", True),   # no light stays red that long: a signal that never turns green
+])
+def test_standing_with_a_reason_is_not_a_jam_until_no_reason_can_last_that_long(wait, light,
+                                                                                 acts):
+    fake = _FakeTraci(wait=wait, queue={"f1": wait}, light=light)
+    assert (_unjam(fake).jams == 1) is acts
+
+
+def test_a_jam_that_outlasts_clearing_stops_the_run_in_one_line():
+    from edgetraj.errors import EdgetrajError
+
+    with pytest.raises(EdgetrajError, match=r"the ego has stood 200 s in a jam it cannot leave "
+                                            r"\(edge a, t = 100 s\)"):
+        _unjam(_FakeTraci(wait=200.0, queue={}))
+
+
+def test_ego_targets_keep_only_the_strongly_connected_core():
+    """A road that leaves the core and ends (at the map's border) is never an ego target:
+    routed into it, the ego would leave the simulation."""
+    from edgetraj.sim.demand import _strongly_connected_core
+
+    class Lane:
+        def allows(self, vclass):
+            return True
+
+    class Conn:
+        def getFromLane(self):
+            return Lane()
+
+        def getToLane(self):
+            return Lane()
+
+    class Edge:
+        def __init__(self, name, outs):
+            self.name, self.outs = name, outs
+
+        def getID(self):
+            return self.name
+
+        def getOutgoing(self):
+            return {edges[o]: [Conn()] for o in self.outs}
+
+    # a loop a -> b -> c -> a, a spur c -> d -> e (dead end), and f -> a (no way back to f)
+    spec = {"a": ["b"], "b": ["c"], "c": ["a", "d"], "d": ["e"], "e": [], "f": ["a"]}
+    edges = {n: Edge(n, outs) for n, outs in spec.items()}
+    assert _strongly_connected_core(list(edges.values())) == {"a", "b", "c"}

@@ -195,6 +195,60 @@ def _random_persons(net, level: Level, end: float, rng) -> list[tuple[float, str
 
 
 def ego_targets(net) -> list[str]:
-    """OSM: candidate edges for the ego (long enough to insert on), sorted for determinism."""
-    edges = [e for e in drivable_edges(net) if e.getLength() > EGO_LENGTH_M + 2]
+    """OSM: candidate edges for the ego (long enough to insert on), sorted for determinism;
+    only edges of the largest strongly connected part of the road network, so that from
+    wherever the ego is sent it can always be sent on (any route between two edges of that
+    part stays in it): an imported map has roads that end at its border, and an ego routed
+    into one left the simulation."""
+    core = _strongly_connected_core(drivable_edges(net))
+    edges = [e for e in drivable_edges(net) if e.getLength() > EGO_LENGTH_M + 2
+             and e.getID() in core]
     return [e.getID() for e in sorted(edges, key=lambda e: (-e.getLength(), e.getID()))]
+
+
+def _passenger_successors(edge) -> list[str]:
+    return sorted(to.getID() for to, conns in edge.getOutgoing().items()
+                  if any(c.getFromLane().allows("passenger") and c.getToLane().allows("passenger")
+                         for c in conns))
+
+
+def _strongly_connected_core(edges) -> set[str]:
+    """The ids of the largest strongly connected set of `edges` (Kosaraju, iterative: an
+    imported city has thousands of edges, deeper than Python's recursion limit)."""
+    ids = {e.getID() for e in edges}
+    succ = {e.getID(): [t for t in _passenger_successors(e) if t in ids] for e in edges}
+    pred: dict[str, list[str]] = {i: [] for i in ids}
+    for a, outs in succ.items():
+        for b in outs:
+            pred[b].append(a)
+    order, seen = [], set()
+    for start in sorted(ids):  # first pass: finishing order on the graph
+        if start in seen:
+            continue
+        seen.add(start)
+        stack = [(start, iter(succ[start]))]
+        while stack:
+            node, it = stack[-1]
+            nxt = next((n for n in it if n not in seen), None)
+            if nxt is None:
+                order.append(node)
+                stack.pop()
+            else:
+                seen.add(nxt)
+                stack.append((nxt, iter(succ[nxt])))
+    best, assigned = set(), set()
+    for start in reversed(order):  # second pass, on the reversed graph
+        if start in assigned:
+            continue
+        part, todo = set(), [start]
+        assigned.add(start)
+        while todo:
+            node = todo.pop()
+            part.add(node)
+            for n in pred[node]:
+                if n not in assigned:
+                    assigned.add(n)
+                    todo.append(n)
+        if len(part) > len(best):
+            best = part
+    return best

@@ -1,4 +1,6 @@
-"""Road networks: the shipped `ring` (netconvert inputs in networks/) or an OpenStreetMap file.
+"""Road networks: the shipped `ring` (netconvert inputs in networks/), an OpenStreetMap file,
+or a SUMO network file (.net.xml or .net.xml.gz: a map imported before, such as the city
+networks the SUMO wheel ships), given as `--osm FILE` like an OpenStreetMap extract.
 
 Both are converted with SUMO's own netconvert into a .net.xml in a work folder; the renderer
 reads the same .net.xml (through sumolib) that the traffic run loads, so what is drawn is what
@@ -29,7 +31,6 @@ RING_ZEBRAS = ("SZ", "NZ")
 
 _NETCONVERT_COMMON = [
     "--walkingareas", "true",
-    "--no-turnarounds", "true",
     "--junctions.corner-detail", "5",
     "--no-warnings", "true",
     "--seed", "1",
@@ -42,6 +43,10 @@ _NETCONVERT_OSM = [
     "--junctions.join", "true",
     "--remove-edges.isolated", "true",
     "--keep-edges.components", "1",   # only the largest connected part: the ego can always go on
+    # ...except at a dead end, where an imported road just stops: without a turnaround there
+    # a car routed through it waits at the end for ever and the queue behind it with it (the
+    # ego stood 201 of 300 frames on spreewaldring.osm)
+    "--no-turnarounds.except-deadend", "true",
     "--keep-edges.by-vclass", "passenger,pedestrian",
     "--osm.sidewalks", "true",
     "--osm.crossings", "true",
@@ -94,9 +99,11 @@ def build_network(workdir: Path, name: str = "ring", osm: str | Path | None = No
         if not osm.is_file():
             raise EdgetrajError(f"{osm}: no such OpenStreetMap file")
         out = workdir / "osm.net.xml"
-        _run_netconvert(["--osm-files", str(osm.resolve()), "-o", str(out), *_NETCONVERT_OSM],
-                        str(osm))
-        info = NetworkInfo(out, osm.stem)
+        # a SUMO network (netconvert's own output, e.g. a city SUMO ships) goes through the
+        # same clean-up as an OSM import: sidewalks, crossings, one component, dead ends
+        source = ["-s" if is_sumo_network(osm) else "--osm-files", str(osm.resolve())]
+        _run_netconvert([*source, "-o", str(out), *_NETCONVERT_OSM], str(osm))
+        info = NetworkInfo(out, map_name(osm))
         _check_drivable(info, str(osm))
         return info
     if name not in SHIPPED:
@@ -104,9 +111,27 @@ def build_network(workdir: Path, name: str = "ring", osm: str | Path | None = No
     out = workdir / f"{name}.net.xml"
     src = NETWORKS_DIR
     _run_netconvert(["-n", str(src / f"{name}.nod.xml"), "-e", str(src / f"{name}.edg.xml"),
-                     "-x", str(src / f"{name}.con.xml"), "-o", str(out)], f"network {name}")
+                     "-x", str(src / f"{name}.con.xml"), "-o", str(out),
+                     "--no-turnarounds", "true"], f"network {name}")
     return NetworkInfo(out, name, ego_loop=RING_CCW, bend_edges=RING_BENDS,
                        zebra_nodes=RING_ZEBRAS)
+
+
+SUMO_NETWORK_SUFFIXES = (".net.xml", ".net.xml.gz")
+
+
+def is_sumo_network(path: Path) -> bool:
+    """A SUMO .net.xml(.gz), as opposed to an OpenStreetMap extract (.osm, .osm.xml, ...)."""
+    return path.name.lower().endswith(SUMO_NETWORK_SUFFIXES)
+
+
+def map_name(path: Path) -> str:
+    """The map's name without its suffixes (bs.net.xml.gz -> bs)."""
+    name = path.name
+    for suffix in (*SUMO_NETWORK_SUFFIXES, ".osm.xml", ".osm"):
+        if name.lower().endswith(suffix):
+            return name[:-len(suffix)] or name
+    return path.stem
 
 
 def drivable_edges(net) -> list:

@@ -244,11 +244,12 @@ def _insert_osm_ego(traci, cfg: TrafficConfig, rng) -> None:
                         "roads of useful length)")
 
 
-def _retarget_osm_ego(traci, cfg: TrafficConfig, rng) -> None:
-    """Before the ego reaches the end of its route, send it on somewhere else."""
+def _retarget_osm_ego(traci, cfg: TrafficConfig, rng, force: bool = False) -> None:
+    """Before the ego reaches the end of its route (or, with `force`, now), send it on
+    somewhere else."""
     route = traci.vehicle.getRoute(EGO_ID)
     idx = traci.vehicle.getRouteIndex(EGO_ID)
-    if idx < len(route) - 2:
+    if idx < len(route) - 2 and not force:
         return
     targets = cfg.ego_targets
     for _ in range(40):
@@ -321,6 +322,58 @@ def _clear_gridlock(traci) -> int:
     return n
 
 
+# OSM: the ego standing this long with no reason to (a red light or a pedestrian ahead) is
+# in a jam it cannot leave by itself; standing EGO_REASON_MAX_S is a jam whatever the reason
+# (no light stays red that long: an imported signal whose green never comes for its lane, or
+# a blocked junction behind the light); past EGO_JAM_GIVE_UP_S despite clearing, the run stops.
+EGO_JAM_S = 20.0
+EGO_REASON_MAX_S = 90.0
+EGO_JAM_GIVE_UP_S = 180.0
+
+
+def _reason_to_stand(traci, crossings: dict[str, frozenset[str]]) -> bool:
+    """A red or yellow light within 50 m ahead, or a person on a crossing over the ego's
+    current or next two edges: standing is traffic, not a jam."""
+    for _tls, _idx, dist, state in traci.vehicle.getNextTLS(EGO_ID)[:1]:
+        if dist < 50.0 and state in "rRyYu":
+            return True
+    route, i = traci.vehicle.getRoute(EGO_ID), traci.vehicle.getRouteIndex(EGO_ID)
+    ahead = set(route[max(i, 0):i + 3])
+    return any(not crossings.get(traci.person.getRoadID(p), frozenset()).isdisjoint(ahead)
+               for p in traci.person.getIDList())
+
+
+def _unjam_ego(traci, cfg: TrafficConfig, rng, crossings, counts: _Counts) -> None:
+    """OSM: an ego standing EGO_JAM_S with no reason waits in a jam (cars waiting for each
+    other, a queue at a road that leads nowhere). Take out the queue ahead of it that waits as
+    long, and the long-waiting cars at the junction it is stuck at, and send it elsewhere; a
+    jam that outlasts that stops the run with one line rather than record a still frame."""
+    wait = traci.vehicle.getWaitingTime(EGO_ID)
+    if wait < EGO_JAM_S or (wait < EGO_REASON_MAX_S and _reason_to_stand(traci, crossings)):
+        return
+    if wait > EGO_JAM_GIVE_UP_S:
+        raise EdgetrajError(
+            f"simulation: the ego has stood {wait:.0f} s in a jam it cannot leave (edge "
+            f"{traci.vehicle.getRoadID(EGO_ID)}, t = {traci.simulation.getTime():.0f} s) after "
+            f"{counts.jams} clearing attempts; try another --seed or map")
+    queue, v = [], EGO_ID
+    for _ in range(20):
+        lead = traci.vehicle.getLeader(v, 100.0)
+        if not lead or not lead[0] or lead[0] in queue or lead[0] == EGO_ID:
+            break
+        v = lead[0]
+        queue.append(v)
+    ex, ey = traci.vehicle.getPosition(EGO_ID)
+    near = [u for u in traci.vehicle.getIDList() if u != EGO_ID and u not in queue
+            and math.dist(traci.vehicle.getPosition(u), (ex, ey)) < 30.0]
+    for u in queue + near:
+        if traci.vehicle.getWaitingTime(u) >= EGO_JAM_S:
+            traci.vehicle.remove(u)
+            counts.jam_removed += 1
+    _retarget_osm_ego(traci, cfg, rng, force=True)
+    counts.jams += 1
+
+
 def _simulate(traci, conn, cfg: TrafficConfig) -> None:
     """Step SUMO from the ego's insertion for the recording's duration; send the recorded
     frames in chunks of 20, then ("done", (the ego's 0.1 s trace, the run's counters))."""
@@ -336,6 +389,8 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
     chunk: list[Frame] = []
     for k in range(n_steps):
         t, cx, cy, heading = _ego_step(traci, cfg, rng, k, ego_path, tr, counts)
+        if cfg.osm and k % 10 == 0:
+            _unjam_ego(traci, cfg, rng, crossings, counts)
         if k % cfg.steps_per_frame:
             continue
         vehicles, vids = _read_vehicles(traci, lanes, watch, cx, cy, t)
@@ -357,6 +412,7 @@ def _simulate(traci, conn, cfg: TrafficConfig) -> None:
         "lane_changes": int(watch.lane_changes), "lane_changes_on_bends": int(watch.bend_lane_changes),
         "bend_lane_change_events": watch.bend_change_events[:50],
         "passes": len(passes), "removed_stuck_vehicles": int(counts.removed),
+        "ego_jams_cleared": int(counts.jams), "jam_vehicles_removed": int(counts.jam_removed),
         "ego_passes": sum(1 for p in passes if EGO_ID in (p["passer"], p["passed"])),
         "pass_events": passes[:200],
         "vehicles_departed_while_recording": int(counts.departed),
@@ -373,6 +429,8 @@ class _Counts:
     collisions: int = 0
     departed: int = 0  # vehicles departed while recording
     removed: int = 0   # OSM: stuck vehicles taken out (_clear_gridlock)
+    jams: int = 0      # OSM: times the ego stood in a jam and it was cleared (_unjam_ego)
+    jam_removed: int = 0  # vehicles taken out of those jams
 
 
 def _insert_ego(traci, cfg: TrafficConfig, rng) -> int:
