@@ -331,7 +331,8 @@ def predict(model, streaming, data, out, video, video_fps, every, threads, overw
               help="Seconds between recorded frames (a multiple of SUMO's 0.1 s step).")
 @click.option("--network", default="ring", show_default=True, help="Shipped road network.")
 @click.option("--osm", type=click.Path(), metavar="FILE",
-              help="Drive on this OpenStreetMap extract instead of --network.")
+              help="Drive on this map instead of --network: an OpenStreetMap extract (.osm) "
+                   "or a SUMO network (.net.xml, .net.xml.gz).")
 @click.option("--sensor-noise", is_flag=True, help="Add seeded Gaussian IMU/gyro noise.")
 @click.option("--camera-ahead", type=float, default=0.0, show_default=True,
               help="Metres the BEV camera sits ahead of the ego (0: the paper's camera).")
