@@ -145,7 +145,9 @@ def test_bad_input_names_the_row_and_leaves_nothing(synthetic_recording, tmp_pat
     assert not out.exists()
     import cv2
     cv2.imwrite(str(rec / "7.png"), np.zeros((480, 640, 3), np.uint8))
-    with pytest.raises(EdgetrajError, match=r"7\.png \(row 7\): .*640x480, the camera's frames are 800x600"):
+    # any 4:3 size is a camera frame, but one recording's frames share its first one's size
+    with pytest.raises(EdgetrajError, match=r"7\.png \(row 7\): frame is 640x480, the "
+                                            r"recording's first frame 800x600"):
         predict_recording(handmade_model, rec, out, video=True)
     assert not out.exists() and not list(tmp_path.glob(".out.*"))
     (rec / "7.png").write_bytes(b"not a png")

@@ -413,9 +413,11 @@ def test_standstill_gate_outputs_the_prior_below_the_speed_and_survives_the_fold
         np.testing.assert_allclose(net(frames, odo).numpy(), before.numpy(), atol=1e-5)
 
 
-# Learning rate 0 and no dropout: training leaves the weights as they start, so the loss it
-# reports can be recomputed from the saved model; one batch holds the whole train split.
-FROZEN = ("train.lr=0", "model.fc_dropout=0", "model.lstm_dropout=0", "train.batch_size=1000")
+# A learning rate far below float32's resolution of the weights (0 is refused: config
+# ranges) and no dropout: training leaves the weights as they start, so the loss it reports
+# can be recomputed from the saved model; one batch holds the whole train split.
+FROZEN = ("train.lr=1e-30", "model.fc_dropout=0", "model.lstm_dropout=0",
+          "train.batch_size=1000")
 
 
 def _frozen_errors(run, recording, split: str):
