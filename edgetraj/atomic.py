@@ -92,7 +92,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         yield tmp
         os.replace(tmp, path)
     except OSError as e:
-        if e.filename in (str(tmp), tmp):  # a full disk while writing: name the target
+        # a full disk while writing (a write() error names no file): name the target
+        if e.filename in (str(tmp), tmp, None):
             raise OSError(e.errno, e.strerror, str(path)) from None
         raise
     finally:
@@ -174,7 +175,12 @@ def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterat
         raise EdgetrajError(f"{path}: folder is not empty (pass --overwrite to replace it)")
     tmp = temp_directory(path)
     try:
-        yield tmp
+        try:
+            yield tmp
+        except OSError as e:  # a full disk while building: name the folder the user gave
+            if e.filename is None or str(e.filename).startswith(str(tmp)):
+                raise OSError(e.errno, e.strerror, str(path)) from None
+            raise
         if path.exists():
             old = path.with_name(f".{path.name}.old-{os.getpid()}")
             os.replace(path, old)

@@ -2,11 +2,14 @@
 
 `preprocess_frame` is the one definition of what the model sees; training, export calibration
 and the torch-free runtime all call it, so a deployed model gets exactly the pixels it was
-trained on. Resizing averages (a plain 6x subsample would alias thin lane markings away):
-halvings by area while the frame is at least twice the target, then one bilinear step of
-less than 2x, where every source pixel still contributes. That is OpenCV's fast path: 800x600
--> 128x96 costs about a seventh of a direct INTER_AREA at the non-integer factor 6.25, and
-differs from it by 0.06 grey levels on average (docs/results.md, "Preprocessing").
+trained on. One rule for the camera's frames everywhere (train, export, predict): any 4:3
+size is accepted and resized here (`check_frame_size`), and all frames of one recording
+must share one size (`decode_frame` callers compare against the first). Resizing averages
+(a plain 6x subsample would alias thin lane markings away): halvings by area while the frame
+is at least twice the target, then one bilinear step of less than 2x, where every source
+pixel still contributes. That is OpenCV's fast path: 800x600 -> 128x96 costs about a seventh
+of a direct INTER_AREA at the non-integer factor 6.25, and differs from it by 0.06 grey
+levels on average (docs/results.md, "Preprocessing").
 
 A recording's frames are decoded once into the frame store (edgetraj.data.frame_store: one
 memory-mapped .npy per recording and size, keyed by the table, the images' sizes and mtimes,
@@ -31,9 +34,7 @@ def preprocess_frame(bgr: np.ndarray, width: int, height: int, source: str = "fr
         raise EdgetrajError(f"{source}: expected a uint8 image array")
     if bgr.ndim != 3 or bgr.shape[2] != 3:
         raise EdgetrajError(f"{source}: expected 3 colour channels, got shape {bgr.shape}")
-    if bgr.shape[1] * 3 != bgr.shape[0] * 4:
-        raise EdgetrajError(
-            f"{source}: {bgr.shape[1]}x{bgr.shape[0]} is not 4:3 (the paper's camera is 800x600)")
+    check_frame_size(bgr.shape[1], bgr.shape[0], source)
     while bgr.shape[1] >= 2 * width and bgr.shape[0] >= 2 * height:
         bgr = cv2.resize(bgr, (bgr.shape[1] // 2, bgr.shape[0] // 2), interpolation=cv2.INTER_AREA)
     if bgr.shape[:2] != (height, width):
@@ -41,7 +42,23 @@ def preprocess_frame(bgr: np.ndarray, width: int, height: int, source: str = "fr
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def read_frame(path: Path, width: int, height: int, row: int | None = None) -> np.ndarray:
+def check_frame_size(width: int, height: int, source: str = "frame") -> None:
+    """The camera-frame rule: any 4:3 size (the paper's camera is 800x600)."""
+    if width * 3 != height * 4 or width < 4:
+        raise EdgetrajError(f"{source}: {width}x{height} is not 4:3 (the paper's camera is "
+                            "800x600; any 4:3 size is resized to the model's)")
+
+
+def check_same_size(img: np.ndarray, first: tuple[int, int], source: str) -> None:
+    """All frames of a recording share one size: `first` is the (width, height) of its first."""
+    if (img.shape[1], img.shape[0]) != tuple(first):
+        raise EdgetrajError(f"{source}: frame is {img.shape[1]}x{img.shape[0]}, the "
+                            f"recording's first frame {first[0]}x{first[1]} (all frames of a "
+                            "recording must be one size)")
+
+
+def decode_frame(path: Path, row: int | None = None) -> np.ndarray:
+    """An image file as OpenCV BGR uint8, or one line naming the file and row."""
     import cv2
 
     where = f"{path}" + (f" (row {row})" if row is not None else "")
@@ -50,6 +67,17 @@ def read_frame(path: Path, width: int, height: int, row: int | None = None) -> n
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise EdgetrajError(f"{where}: cannot decode image (corrupt or not an image)")
+    return img
+
+
+def read_frame(path: Path, width: int, height: int, row: int | None = None,
+               first_size: tuple[int, int] | None = None) -> np.ndarray:
+    """An image file as the model sees it; `first_size`: the recording's first frame's
+    (width, height), which this one must match."""
+    img = decode_frame(path, row)
+    where = f"{path}" + (f" (row {row})" if row is not None else "")
+    if first_size is not None:
+        check_same_size(img, first_size, where)
     return preprocess_frame(img, width, height, where)
 
 
