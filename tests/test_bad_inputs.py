@@ -457,9 +457,7 @@ ROWS = [
         r"wrote {ws}/p"),
     Row("inspect-640x480", "inspect --data {rec640}", 0, r"800x600|640x480|frames"),
     Row("export-calibrates-on-640x480",
-        "export --run {run} --out {ws}/x --no-int8 --calib-data {rec640}", 0, r"",
-        marks=(pytest.mark.xfail(strict=True, reason="export/pipeline.py _check_frame_size "
-                                 "still demands 800x600 (owner's one-line change)"),)),
+        "export --run {run} --out {ws}/x --no-int8 --calib-data {rec640}", 0, r""),
     Row("train-not-4-3", "train --data {rec_not43} --out {ws}/run TINY", 2,
         r"{rec_not43}/0.png \(row 0\): 160x100 is not 4:3", out="{ws}/run"),
     Row("predict-not-4-3", "predict --model {model} --data {rec_not43} --out {ws}/p", 2,

@@ -57,22 +57,16 @@ def _data_paths(run: Path, run_meta: dict, calib_data) -> tuple[list[Path], list
     if calib_data:
         paths = [calib_data] if isinstance(calib_data, (str, os.PathLike)) else list(calib_data)
         return [Path(p) for p in paths], []
-    sources = run_meta.get("sources", [])
-    tables = [s.get("table") for s in sources]
-    if not tables:
-        raise EdgetrajError(f"{run / 'run.json'}: no data sources recorded; pass --calib-data REC")
-    missing = [t for t in tables if not Path(t).is_file()]
-    if missing:
-        raise EdgetrajError(f"{missing[0]}: the run's recording is gone; pass --calib-data REC")
-    return ([Path(s["table"]) for s in sources if not s.get("mined")],
-            [Path(s["table"]) for s in sources if s.get("mined")])
+    from edgetraj.data.dataset import run_recordings
+
+    return run_recordings(run, run_meta)
 
 
 def _check_frame_size(paths: list[Path]) -> None:
-    """Camera frames must be the 800x600 the runtime resizes from (docs/format.md)."""
+    """Camera frames follow the one rule (any 4:3 size, docs/format.md) before calibrating."""
     import cv2
 
-    from edgetraj.data.camera import IMAGE_HEIGHT, IMAGE_WIDTH
+    from edgetraj.data.frames import check_frame_size
     from edgetraj.data.recording import load_recording
 
     for p in paths:
@@ -80,10 +74,7 @@ def _check_frame_size(paths: list[Path]) -> None:
         img = cv2.imread(str(rec.image_path(0)), cv2.IMREAD_COLOR)
         if img is None:
             raise EdgetrajError(f"{rec.image_path(0)} (row 0): cannot decode image")
-        if img.shape[:2] != (IMAGE_HEIGHT, IMAGE_WIDTH):
-            raise EdgetrajError(
-                f"{rec.image_path(0)} (row 0): frame is {img.shape[1]}x{img.shape[0]}, "
-                f"calibration needs the camera's {IMAGE_WIDTH}x{IMAGE_HEIGHT} frames")
+        check_frame_size(img.shape[1], img.shape[0], f"{rec.image_path(0)} (row 0)")
 
 
 def _versions() -> dict:
