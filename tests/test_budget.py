@@ -25,6 +25,7 @@ from edgetraj.budget import (
     shipped_devices,
     verdict,
 )
+from edgetraj.budget.verdict import npu_op_cycles
 from edgetraj.cli import cli
 from edgetraj.errors import EdgetrajError
 from edgetraj.testing import random_weight, save_graph
@@ -347,9 +348,12 @@ def test_shipped_devices_and_their_figures():
     assert {"generic-npu-1tops", "ethos-u55-256", "ethos-u65-512", "k210-kpu",
             "rpi4-cpu"} <= set(shipped_devices())
     u55, u65 = load_device("ethos-u55-256"), load_device("ethos-u65-512")
-    assert u55.peak_int8_tops == pytest.approx(256 * 2 * 400e6 / 1e12)
+    # clocks of Vela's default system configs (U55 High_End_Embedded 500 MHz, U65
+    # Client_Server 1 GHz); Vela places int8 LSTM cells on the NPU, never dynamic quantization
+    assert u55.peak_int8_tops == pytest.approx(256 * 2 * 500e6 / 1e12)
     assert u65.peak_int8_tops == pytest.approx(512 * 2 * 1e9 / 1e12)
-    assert "LSTM" not in u55.supported_ops and "LSTM" not in u65.supported_ops
+    assert "LSTM" in u55.supported_ops and "LSTM" in u65.supported_ops
+    assert not u55.dynamic_quantization and not u65.dynamic_quantization
     assert not load_device("rpi4-cpu").has_accelerator
     assert load_device("k210-kpu").conv_kernel_sizes == (1, 3)
 
@@ -441,7 +445,10 @@ def test_qdq_precision_and_lstm_fallback_on_ethos(tmp_path):
     assert cpu_ops >= lstm.ops
     acc_ops = v["accelerator_ops"]
     assert acc_ops >= conv_ops
-    want = acc_ops / (0.2048e12 * 0.5) + sum(
+    # Ethos-U: the accelerator side is timed as Vela does (per op cycles at the clock)
+    npu = sum(npu_op_cycles(n, dev.vela, dev.vela.mode()) for n in c.nodes
+              if n.canonical in dev.supported_ops and n.precision in dev.precisions)
+    want = npu / dev.vela.core_clock_hz + sum(
         n.ops / ((dev.cpu_gops_int8 if n.precision == "int8" else dev.cpu_gops) * 1e9)
         for n in c.nodes if n.ops and not (n.canonical in dev.supported_ops
                                            and n.precision in dev.precisions))

@@ -46,6 +46,13 @@ class NodeCount:
     kind: str | None = None
     conv_kernel: list[int] | None = None
     unknown: bool = False
+    # what the NPU time model needs (verdict.py): feature-map bytes the op reads (None: not
+    # known, e.g. an ONNX count), whether it moves data at all (a reshape does not), and for
+    # a TFLite count why Vela's rules keep it off the NPU (None: they allow it)
+    input_bytes: int | None = None
+    moves_data: bool = True
+    npu_reason: str | None = None
+    source: str = "onnx"  # or "tflite" (budget/tflite.py: NHWC, Vela's rules applied)
 
     @property
     def ops(self) -> int:

@@ -3,7 +3,11 @@
 A profile has an optional `[accelerator]` (peak INT8 TOPS, a sustained-utilisation factor,
 the precisions and ONNX op types it runs, optionally the conv kernel sizes it supports), a
 `[host_cpu]` that runs everything else (sustained GOPS, optionally a separate int8 rate),
-and `[memory]` (SRAM for activations, flash for weights). Each shipped file says in a
+and `[memory]` (SRAM for activations, flash for weights). `int8_recipe` names how an
+export for this device quantizes its ONNX files (INT8_RECIPES). An Arm Ethos-U profile also
+has `[vela]`: what Vela's system config holds (accelerator configuration, clock, the bytes
+per NPU cycle of each memory) and its memory modes (where weights and feature maps live),
+from which `budget` times each layer as Vela does (verdict.py). Each shipped file says in a
 comment where its numbers come from and which ones are assumptions.
 """
 
@@ -17,6 +21,46 @@ from edgetraj.errors import EdgetrajError
 
 DEVICES_DIR = Path(__file__).resolve().parent / "devices"
 DEFAULT_DEVICE = "generic-npu-1tops"
+# INT8 recipes an export can follow (export.pipeline maps them onto ORT's quantizer):
+# activation type, symmetric activations, reduce_range (7-bit weights); weights are always
+# int8, symmetric, per channel by default.
+INT8_RECIPES = {
+    "u8s8": {"activation_type": "uint8", "activation_symmetric": False, "reduce_range": False,
+             "why": "x86 with VNNI: U8 activations, S8 weights at full range (MLAS U8S8)"},
+    "u8s8-reduce-range": {
+        "activation_type": "uint8", "activation_symmetric": False, "reduce_range": True,
+        "why": "x86 without VNNI (AVX2 vpmaddubsw saturates 16-bit sums): 7-bit weights"},
+    "s8s8": {"activation_type": "int8", "activation_symmetric": False, "reduce_range": False,
+             "why": "Arm CPU / NPU (CMSIS-NN, TFLite, Vela): int8 activations, int8 symmetric "
+                    "per-channel weights"},
+}
+
+
+@dataclass(frozen=True)
+class VelaConfig:
+    """What Vela's vela.ini holds for one system config (budget/vela.memory_model reads the
+    same from the file): memories by name with their bytes per NPU cycle, and per memory
+    mode where the weights and feature maps live (and the arena cache size, if any)."""
+
+    accelerator: str                 # Vela's --accelerator-config, e.g. ethos-u55-256
+    system_config: str
+    memory_mode: str                 # the default mode (budget --memory-mode picks another)
+    core_clock_hz: float
+    memories: dict[str, float]       # memory -> bytes per NPU cycle
+    memory_modes: dict[str, dict]    # mode -> {"weights": mem, "feature_maps": mem, ...}
+    op_costs: dict[str, float]       # the time model's constants (verdict.npu_op_cycles)
+    tflite_ops: frozenset[str]       # the TFLite operators Vela can place on the NPU
+
+    @property
+    def macs_per_cycle(self) -> int:
+        return int(self.accelerator.rsplit("-", 1)[1])
+
+    def mode(self, name: str | None = None) -> dict:
+        name = name or self.memory_mode
+        if name not in self.memory_modes:
+            raise EdgetrajError(f"--memory-mode: {name!r} is not one of "
+                                f"{', '.join(self.memory_modes)} ({self.system_config})")
+        return self.memory_modes[name] | {"name": name}
 
 
 @dataclass(frozen=True)
@@ -34,6 +78,9 @@ class Device:
     cpu_gops_int8: float
     sram_bytes: int
     flash_bytes: int
+    int8_recipe: str = "u8s8"
+    vela: VelaConfig | None = None
+    dynamic_quantization: bool = True  # runs ORT's dynamically quantized ops (Ethos-U: no)
 
     @property
     def has_accelerator(self) -> bool:
@@ -48,7 +95,14 @@ class Device:
                 "peak_int8_tops": self.peak_int8_tops, "utilisation": self.utilisation,
                 "effective_tops": self.effective_tops, "host_cpu": self.cpu_name,
                 "host_cpu_gops": self.cpu_gops, "host_cpu_gops_int8": self.cpu_gops_int8,
-                "sram_bytes": self.sram_bytes, "flash_bytes": self.flash_bytes}
+                "sram_bytes": self.sram_bytes, "flash_bytes": self.flash_bytes,
+                "int8_recipe": self.int8_recipe,
+                "vela": None if self.vela is None else {
+                    "accelerator": self.vela.accelerator,
+                    "system_config": self.vela.system_config,
+                    "memory_mode": self.vela.memory_mode,
+                    "core_clock_hz": self.vela.core_clock_hz,
+                    "memory_bytes_per_cycle": self.vela.memories}}
 
 
 def shipped_devices() -> list[str]:
@@ -118,6 +172,10 @@ def _parse(path: Path, d: dict) -> Device:
     else:
         tops, util, ops, precisions, kernels = 0.0, 1.0, [], [], None
     gops = _field(path, cpu, "host_cpu", "gops", float)
+    recipe = _field(path, d, "", "int8_recipe", str, False, "u8s8")
+    if recipe not in INT8_RECIPES:
+        raise EdgetrajError(f"{path}: int8_recipe: {recipe!r} is not one of "
+                            f"{', '.join(INT8_RECIPES)}")
     return Device(
         name=name, description=_field(path, d, "", "description", str, False, name),
         source=str(path), peak_int8_tops=tops, utilisation=util,
@@ -127,4 +185,45 @@ def _parse(path: Path, d: dict) -> Device:
         cpu_gops=gops, cpu_gops_int8=_field(path, cpu, "host_cpu", "gops_int8", float, False,
                                             gops),
         sram_bytes=_field(path, mem, "memory", "sram_bytes", int),
-        flash_bytes=_field(path, mem, "memory", "flash_bytes", int))
+        flash_bytes=_field(path, mem, "memory", "flash_bytes", int),
+        int8_recipe=recipe, vela=_vela(path, d.get("vela")),
+        dynamic_quantization=bool((acc or {}).get("dynamic_quantization", True)))
+
+
+OP_COSTS = ("conv_utilisation", "conv_ofm_granule", "fc_weights_per_cycle",
+            "encoded_bytes_per_channel", "add_cycles_per_element", "mul_cycles_per_element",
+            "lut_cycles_per_op", "lut_cycles_per_element", "move_cycles_per_op",
+            "move_cycles_per_element", "transpose_cycles_per_element",
+            "pool_cycles_per_element")
+
+
+def _op_costs(path: Path, v: dict) -> dict[str, float]:
+    costs = _field(path, v, "vela", "op_costs", dict)
+    return {k: _field(path, costs, "vela.op_costs", k, float, positive=False) for k in OP_COSTS}
+
+
+def _vela(path: Path, v) -> VelaConfig | None:
+    if v is None:
+        return None
+    if not isinstance(v, dict):
+        raise EdgetrajError(f"{path}: [vela]: must be a table")
+    mems = _field(path, v, "vela", "memories", dict)
+    modes = _field(path, v, "vela", "memory_modes", dict)
+    for name, bpc in mems.items():
+        if not isinstance(bpc, (int, float)) or not bpc > 0:
+            raise EdgetrajError(f"{path}: [vela.memories] {name}: must be a positive number")
+    for name, mode in modes.items():
+        for key in ("weights", "feature_maps"):
+            if not isinstance(mode, dict) or mode.get(key) not in mems:
+                raise EdgetrajError(f"{path}: [vela.memory_modes.{name}] {key}: must name "
+                                    f"one of the memories {', '.join(mems)}")
+    cfg = VelaConfig(
+        accelerator=_field(path, v, "vela", "accelerator", str),
+        system_config=_field(path, v, "vela", "system_config", str),
+        memory_mode=_field(path, v, "vela", "memory_mode", str),
+        core_clock_hz=_field(path, v, "vela", "core_clock_hz", float),
+        memories={k: float(b) for k, b in mems.items()}, memory_modes=modes,
+        op_costs=_op_costs(path, v),
+        tflite_ops=frozenset(_field(path, v, "vela", "supported_tflite_ops", list)))
+    cfg.mode()  # the default mode must be one of them
+    return cfg

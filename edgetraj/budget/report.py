@@ -4,41 +4,56 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
+from pathlib import Path
 
 from edgetraj.budget.costs import CONVENTION
 from edgetraj.budget.counter import count_model
 from edgetraj.budget.devices import DEFAULT_DEVICE, load_device
 from edgetraj.budget.handlers import Handler
 from edgetraj.budget.load import DEFAULT_MAX_BYTES
+from edgetraj.budget.tflite import count_tflite
 from edgetraj.budget.verdict import combine, verdict
+from edgetraj.errors import EdgetrajError
 
 
 def budget(model: str | os.PathLike, device: str = DEFAULT_DEVICE, fps: float = 10.0,
            batch: int = 1, dims: dict[str, int] | None = None, allow_unknown: bool = False,
            max_bytes: int = DEFAULT_MAX_BYTES, streaming: tuple | None = None,
-           per_layer: bool = False, handlers: Mapping[str, Handler] | None = None) -> dict:
+           per_layer: bool = False, handlers: Mapping[str, Handler] | None = None,
+           memory_mode: str | None = None) -> dict:
     """The whole report. Top-level keys are the window model's verdict; with `streaming`
     (encoder, temporal) a `streaming` key holds the per-frame verdict (one encoder call +
     one temporal step), which then decides `decided_by`/`within_budget_overall`.
-    `handlers` add or override op handlers for these counts (see count_model)."""
+    `handlers` add or override op handlers for these counts (see count_model). A .tflite
+    model is counted by budget/tflite.py (with Vela's placement rules on an Ethos-U
+    profile); `memory_mode` picks one of an Ethos-U profile's memory modes."""
     dev = load_device(device)
     kw = dict(batch=batch, dims=dims, allow_unknown=allow_unknown, max_bytes=max_bytes,
               handlers=handlers)
-    count = count_model(model, **kw)
-    out = verdict(count, dev, fps, per_layer)
+    count = count_any(model, dev, **kw)
+    out = verdict(count, dev, fps, per_layer, memory_mode)
     out["decided_by"] = "window"
     out["within_budget_overall"] = out["within_budget"]
     if streaming:
-        encoder = count_model(streaming[0], **kw)
-        temporal = count_model(streaming[1], **kw)
+        encoder = count_any(streaming[0], dev, **kw)
+        temporal = count_any(streaming[1], dev, **kw)
         frame = verdict(combine([encoder, temporal], "per-frame (encoder + temporal step)"),
-                        dev, fps, per_layer)
-        frame["encoder"] = verdict(encoder, dev, fps)
-        frame["temporal"] = verdict(temporal, dev, fps)
+                        dev, fps, per_layer, memory_mode)
+        frame["encoder"] = verdict(encoder, dev, fps, memory_mode=memory_mode)
+        frame["temporal"] = verdict(temporal, dev, fps, memory_mode=memory_mode)
         out["streaming"] = frame
         out["decided_by"] = "streaming"
         out["within_budget_overall"] = frame["within_budget"]
     return out
+
+
+def count_any(model: str | os.PathLike, device, **kw):
+    """count_model for ONNX, count_tflite for a .tflite (with the device's Vela op list)."""
+    if str(model).endswith(".tflite"):
+        if not Path(model).is_file():
+            raise EdgetrajError(f"{model}: model file not found")
+        return count_tflite(model, device.vela.tflite_ops if device.vela else None)
+    return count_model(model, **kw)
 
 
 def _num(x: int) -> str:
