@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-scale lint bench clean
+.PHONY: venv demo test test-scale test-npu lint bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -28,9 +28,23 @@ test-scale: $(STAMP)
 	$(BIN)/pip install -q -c constraints.txt -e '.[scale]'
 	$(BIN)/python -m pytest -q tests/test_scale.py tests/test_frame_store.py
 
+# The Ethos-U target (docs/npu.md): its own venv, since the npu extra pins typing_extensions
+# below what constraints.txt pins (constraints-npu.txt says why); ~2.2 GB, not needed by `test`.
+NPU_VENV := .venv-npu
+NPU_STAMP := $(NPU_VENV)/.installed
+
+$(NPU_STAMP): pyproject.toml constraints-npu.txt
+	test -x $(NPU_VENV)/bin/python || $(PY) -m venv $(NPU_VENV)
+	$(NPU_VENV)/bin/pip install -q --upgrade pip
+	$(NPU_VENV)/bin/pip install -q -c constraints-npu.txt -e '.[train,dev,npu]'
+	touch $(NPU_STAMP)
+
+test-npu: $(NPU_STAMP)
+	$(NPU_VENV)/bin/python -m pytest -q tests/test_npu.py
+
 bench: $(STAMP)
 	$(BIN)/pip install -q -c constraints.txt -e '.[bench]'
 	$(BIN)/python benchmarks/run_latency.py
 
 clean:
-	rm -rf $(VENV) demo runs build dist *.egg-info
+	rm -rf $(VENV) $(NPU_VENV) demo runs build dist *.egg-info

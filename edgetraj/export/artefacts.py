@@ -98,16 +98,25 @@ class Artefact:
     streaming: bool = True            # written only with --streaming
     dynamic_batch: bool = True
     backend: OnnxBackend = field(default=ONNX)
+    gated: bool = False               # its INT8 ADE is judged by the accuracy gate
+    # INT8 checks beyond the gate's trajectories -> export.json "parity" entries
+    int8_parity: Callable[[Checks, Sessions], dict[str, float]] | None = None
 
     def file(self, precision: str) -> str:
         return f"{self.stem}.{precision}{self.backend.suffix}"
+
+    @property
+    def key(self) -> str:
+        """Its name in `Sessions`: the stem, with the suffix for a non-ONNX file (the
+        TFLite step beside the ONNX one is "step.tflite")."""
+        return self.stem if self.backend is ONNX else self.stem + self.backend.suffix
 
 
 class Sessions:
     """The runtime sessions of one precision's files in `work`, each built on first use."""
 
     def __init__(self, rows: list[Artefact], work: Path, precision: str, threads: int):
-        self.rows = {r.stem: r for r in rows}
+        self.rows = {r.key: r for r in rows}
         self.work, self.precision, self.threads = work, precision, threads
         self._open: dict[str, Any] = {}
 
@@ -133,9 +142,10 @@ class Checks:
 
 # ---- the table ----------------------------------------------------------------------------
 
-def build_artefacts(data: ExportData) -> list[Artefact]:
+def build_artefacts(data: ExportData, device=None) -> list[Artefact]:
     """The rows, in export order: the window model first (every other row is checked
-    against it), then the streaming encoder, temporal head and step model."""
+    against it), then the streaming encoder, temporal head and step model; for an Ethos-U
+    `device` (a profile with [vela]) then the TFLite window, encoder and step."""
     import torch
 
     from edgetraj.export.torch_wrappers import export_modules
@@ -159,8 +169,8 @@ def build_artefacts(data: ExportData) -> list[Artefact]:
     def io(kind: str) -> dict:
         return {"kind": kind, "inputs": input_names(kind, odo), "outputs": output_names(kind)}
 
-    def steps(s: Sessions, feeds: Feeds, **kw):
-        return step_through_windows(s["step"], feeds, n, state_shape, odometry_frames=step_odo,
+    def steps(s: Sessions, feeds: Feeds, step: str = "step", **kw):
+        return step_through_windows(s[step], feeds, n, state_shape, odometry_frames=step_odo,
                                     **kw)
 
     def encoder_frames(cal: Feeds) -> np.ndarray:
@@ -171,8 +181,8 @@ def build_artefacts(data: ExportData) -> list[Artefact]:
                  .reshape(len(cal[FRAMES]), n, -1)}
         return feeds | ({ODOMETRY: cal[ODOMETRY]} if odo else {})
 
-    return [
-        Artefact(WINDOW, module=modules.window, example=args, **io("window"),
+    rows = [
+        Artefact(WINDOW, module=modules.window, example=args, **io("window"), gated=True,
                  parity=lambda c: torch_parity(c, frames_odo),
                  calibration=lambda s, cal: cal,
                  trajectories=lambda s, feeds: run_batches(s[WINDOW], feeds),
@@ -196,6 +206,44 @@ def build_artefacts(data: ExportData) -> list[Artefact]:
                  calibration=lambda s, cal: steps(s, cal, calibration=True),
                  trajectories=steps, accuracy_key="int8_step",
                  announce="quantizing the streaming step model"),
+    ]
+    if device is None or device.vela is None:
+        return rows
+    return rows + npu_rows(data, device, io, steps, encoder_frames)
+
+
+def npu_rows(data: ExportData, device, io, steps, encoder_frames) -> list[Artefact]:
+    """The Ethos-U rows: full-INT8 TFLite window, encoder and step (tflite_backend.py),
+    calibrated like the ONNX ones and predicting through the LiteRT interpreter; `io`,
+    `steps` and `encoder_frames` are build_artefacts' helpers."""
+    from edgetraj.export.npu_wrappers import npu_modules
+    from edgetraj.export.tflite_backend import TfliteBackend
+
+    npu, tflite = npu_modules(data.net, data.cfg), TfliteBackend(device)
+
+    def encoder_parity(c: Checks, s: Sessions) -> dict[str, float]:
+        frames = {FRAME: encoder_frames(data.feeds(data.test_w, data.parity_idx[3]))}
+        ref, got = run_batches(c.fp32["encoder"], frames), run_batches(s["encoder.tflite"],
+                                                                       frames)
+        return {"tflite_encoder_vs_fp32_max_abs": float(np.max(np.abs(got - ref))),
+                "tflite_encoder_vs_fp32_mean_abs": float(np.mean(np.abs(got - ref))),
+                "encoder_fp32_absmax": float(np.max(np.abs(ref)))}
+
+    return [
+        Artefact(WINDOW, module=npu.window, example=(), **io("window"), backend=tflite,
+                 calibration=lambda s, cal: cal, parity=lambda c: {},
+                 trajectories=lambda s, feeds: run_batches(s[f"{WINDOW}.tflite"], feeds),
+                 accuracy_key="tflite", gated=True, streaming=False,
+                 announce=f"TFLite for {device.name}: converting the window model"),
+        Artefact("encoder", module=npu.encoder, example=(), **io("encoder"), backend=tflite,
+                 calibration=lambda s, cal: {FRAME: encoder_frames(cal)}, parity=lambda c: {},
+                 int8_parity=encoder_parity,
+                 announce=f"TFLite for {device.name}: converting the encoder"),
+        Artefact("step", module=npu.step, example=(), **io("step"), backend=tflite,
+                 calibration=lambda s, cal: steps(s, cal, calibration=True),
+                 parity=lambda c: {}, accuracy_key="tflite_step", gated=True,
+                 trajectories=lambda s, feeds: steps(s, feeds, step="step.tflite"),
+                 announce=f"TFLite for {device.name}: converting the step model"),
     ]
 
 

@@ -1,7 +1,7 @@
 """How an artefact becomes files, and how they are checked: one backend per file format and
 runtime. The export table (artefacts.py) names a backend per row; the pipeline calls only
-the methods below, so another target (a TFLite file for an Ethos-U NPU, say) is one more
-class with the same methods, and the rows that use it.
+the methods below, so another target is one more class with the same methods, and the rows
+that use it: the Ethos-U TFLite files are `tflite_backend.TfliteBackend`.
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ class OnnxBackend:
     quantization (quantize.py), the ModelSpec in metadata_props, ORT's optimized graph."""
 
     suffix = ".onnx"
+    precisions = ("fp32", "int8")
+    audit_key = "optimized_graph"  # export.json's section for what `audit` returns
 
     def export(self, row, path: Path) -> None:
         """The row's torch module -> an FP32 file at `path`."""
@@ -23,7 +25,7 @@ class OnnxBackend:
         torch_export(row.module, row.example, path, row.inputs, row.outputs,
                      dynamic_batch=row.dynamic_batch)
 
-    def quantize(self, fp32: Path, int8: Path, feeds, work: Path, recipe: dict):
+    def quantize(self, row, fp32: Path, int8: Path, feeds, work: Path, recipe: dict):
         """FP32 file -> INT8 file calibrated on `feeds`; returns the INT8 model."""
         from edgetraj.export import quantize
 

@@ -44,10 +44,12 @@ from edgetraj.export.artefacts import (
     Sessions,
     build_artefacts,
 )
+from edgetraj.export.backends import ONNX
 from edgetraj.runtime.model_spec import PRECISIONS
 
 PARITY_TOLERANCE_M = 1e-3  # FP32 ONNX vs torch, and streaming vs window: "tiny"
 CALIB_SEED = 0
+HOST = "host"  # the default target: this CPU's INT8 recipe, ONNX files only
 
 
 # ---- data ---------------------------------------------------------------------------------
@@ -104,21 +106,27 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
                calibration: str = "minmax", per_channel: bool = True,
                max_ade_increase: float = 0.02, streaming: bool = True, *, lstm: str = "dynamic",
                fc: str = "dynamic", threads: int = 2, gemm_convs: bool = False,
-               log=None) -> dict:
+               target: str = HOST, log=None) -> dict:
     """Export a run folder; returns the content of export.json.
 
     The accuracy gate never raises: a failing INT8 model is written and marked
     `"status": "failed"` in export.json (the CLI exits 1 on it; the user decides).
     `gemm_convs` opts into the AMX-INT8 conv rewrite (`onnx_passes.gemm_path_convs`): faster
     for a runtime on one thread, slower on two with spinning off (docs/export.md).
+    `target`: "host" (this CPU's INT8 recipe, ONNX only) or a device profile name, whose
+    `int8_recipe` the ONNX INT8 files follow; an Ethos-U profile also gets full-INT8 TFLite
+    files of the window, encoder and step, gated like the ONNX INT8 ones and compiled by Vela
+    (docs/npu.md).
     """
     say = log or (lambda m: None)
     t_start = time.perf_counter()
     run, out = Path(run), Path(out)
     _check_options(out, calib_samples, calibration, fc, lstm)
+    device = _target_device(target, int8)
     data, report = _load(run, calib_data, calib_samples, threads, say)
-    table = build_artefacts(data)
+    table = build_artefacts(data, device)
     rows = [r for r in table if streaming or not r.streaming]
+    report["target"] = _describe_target(target, device)
 
     out.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=".export-", suffix=".tmp", dir=out))
@@ -135,9 +143,10 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
         checks = Checks(data, fp32)
         report["parity"] = {}
         for row in rows:  # FP32: export, then check against torch / the window model
-            row.backend.export(row, work / row.file("fp32"))
-            finish(row, "fp32")
-            report["parity"] |= row.parity(checks)
+            if "fp32" in row.backend.precisions:
+                row.backend.export(row, work / row.file("fp32"))
+                finish(row, "fp32")
+                report["parity"] |= row.parity(checks)
         warn = [f"parity {k} = {v:.3g} m exceeds {PARITY_TOLERANCE_M:g} m"
                 for k, v in report["parity"].items() if v > PARITY_TOLERANCE_M]
 
@@ -148,28 +157,81 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
                     say(row.announce.format(windows=len(data.calib_idx),
                                             calibration=calibration))
                 feeds = row.calibration(fp32, data.calibration_feeds)
-                model = row.backend.quantize(work / row.file("fp32"), work / row.file("int8"),
-                                             feeds, work / "q", recipe)
+                model = row.backend.quantize(row, work / row.file("fp32"),
+                                             work / row.file("int8"), feeds, work / "q", recipe)
                 finish(row, "int8", model)
             say(f"accuracy check on {len(data.test_w)} test windows")
-            _accuracy_gate(report, rows, checks, Sessions(rows, work, "int8", threads),
-                           max_ade_increase)
+            int8_sessions = Sessions(rows, work, "int8", threads)
+            _accuracy_gate(report, rows, checks, int8_sessions, max_ade_increase)
+            for row in rows:
+                if row.int8_parity:
+                    report["parity"] |= row.int8_parity(checks, int8_sessions)
             report["size_ratio_int8_fp32"] = (files[f"{WINDOW}.int8.onnx"]["bytes"]
                                               / files[f"{WINDOW}.fp32.onnx"]["bytes"])
         else:
             report["accuracy"] = {"split": "test", "windows": len(data.test_w),
                                   "fp32": _summary(data, checks.window_fp32)}
-        warn += _audit(report, rows, files, work, threads)
+        if any(r.backend.audit_key == "vela" for r in rows):
+            say(f"compiling the TFLite files with Vela for {device.name}")
+        audit_warnings, kept = _audit(report, rows, files, work, threads)
         report["files"] = files
-        report["warnings"] = warn
+        report["warnings"] = warn + audit_warnings
         report["seconds"] = round(time.perf_counter() - t_start, 2)
         write_json(work / "export.json", report)
-        _commit(work, out, list(files), [r.file(p) for r in table for p in PRECISIONS])
+        _commit(work, out, list(files) + kept, _artefact_names(table))
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    for w_ in warn:
+    for w_ in report["warnings"]:
         say(f"warning: {w_}")
     return json.loads((out / "export.json").read_text())
+
+
+def _target_device(target: str, int8: bool):
+    """The device profile of `target` (None for the host); an NPU target is checked for the
+    npu extra here, before any work."""
+    from edgetraj.budget.devices import load_device, shipped_devices
+
+    if target == HOST:
+        return None
+    if target not in shipped_devices():
+        raise EdgetrajError(f"--target: unknown target {target!r} (one of {HOST}, "
+                            f"{', '.join(shipped_devices())})")
+    device = load_device(target)
+    if device.vela is not None:
+        from edgetraj.export.tflite_backend import check_npu_extra
+
+        check_npu_extra()
+        if not int8:
+            raise EdgetrajError(f"--target {target}: the NPU runs INT8 only; drop --no-int8")
+    return device
+
+
+def _describe_target(target: str, device) -> dict:
+    """export.json's "target": the device, its recipe, and for an NPU the TFLite recipe,
+    the converter's and Vela's versions and the system config."""
+    if device is None:
+        return {"name": HOST}
+    out = {"name": target, "device_profile": device.source, "int8_recipe": device.int8_recipe}
+    if device.vela is not None:
+        from edgetraj.budget.vela import vela_version
+        from edgetraj.export.tflite_backend import RECIPE, versions
+
+        out |= {"tflite_recipe": RECIPE, "versions": versions(), "vela_version": vela_version(),
+                "accelerator": device.vela.accelerator,
+                "system_config": device.vela.system_config,
+                "memory_mode": device.vela.memory_mode}
+    return out
+
+
+def _artefact_names(table: list[Artefact]) -> list[str]:
+    """Every file an export may write for these stems (stale ones are removed): the ONNX
+    pair, and the TFLite file with Vela's files whatever the target."""
+    from edgetraj.export.tflite_backend import VELA_FILES
+
+    names = [r.file(p) for r in table for p in PRECISIONS if r.backend is ONNX]
+    for stem in {r.stem for r in table}:
+        names += [f"{stem}.int8.tflite"] + [f"{stem}.int8{s}" for s in VELA_FILES.values()]
+    return names
 
 
 def _check_options(out: Path, calib_samples: int, calibration: str, fc: str, lstm: str) -> None:
@@ -290,45 +352,52 @@ def _summary(data: ExportData, trajectories: np.ndarray) -> dict:
 
 def _accuracy_gate(report: dict, rows: list[Artefact], checks: Checks, int8: Sessions,
                    max_ade_increase: float) -> None:
-    """ADE/FDE of FP32 and of every INT8 path on the test split; the INT8 window model
-    fails the gate when its ADE exceeds FP32's by more than `max_ade_increase` (relative)."""
+    """ADE/FDE of FP32 and of every INT8 path on the test split; the gated ones (the INT8
+    window, and for an NPU target its TFLite window and step) fail the gate when their ADE
+    exceeds FP32's by more than `max_ade_increase` (relative)."""
     data = checks.data
     pred = {"fp32": checks.window_fp32}
     for row in rows:
         if row.accuracy_key:
             pred[row.accuracy_key] = row.trajectories(int8, data.test_feeds)
-    diff = np.abs(pred["int8"] - pred["fp32"])
-    report["parity"]["int8_vs_fp32_max_abs_m"] = float(diff.max())
-    report["parity"]["int8_vs_fp32_mean_abs_m"] = float(diff.mean())
+    gated = [r.accuracy_key for r in rows if r.gated]
+    for key in gated:  # "int8_vs_fp32_max_abs_m", "tflite_vs_fp32_max_abs_m", ...
+        diff = np.abs(pred[key] - pred["fp32"])
+        report["parity"][f"{key}_vs_fp32_max_abs_m"] = float(diff.max())
+        report["parity"][f"{key}_vs_fp32_mean_abs_m"] = float(diff.mean())
     acc = {k: _summary(data, v) for k, v in pred.items()}
-    a32, a8 = acc["fp32"]["ade_m"], acc["int8"]["ade_m"]
-    increase = (a8 - a32) / max(a32, 1e-9)
-    passed = bool(increase <= max_ade_increase)
+    a32 = acc["fp32"]["ade_m"]
+    increase = {k: (acc[k]["ade_m"] - a32) / max(a32, 1e-9) for k in gated}
+    failed = [k for k in gated if not increase[k] <= max_ade_increase]
     report["accuracy"] = {
         "split": "test", "windows": len(data.test_w), **acc,
-        "ade_increase_rel": increase, "max_ade_increase_rel": max_ade_increase,
-        "passed": passed,
+        "ade_increase_rel": increase["int8"], "max_ade_increase_rel": max_ade_increase,
+        "passed": not failed,
     }
-    if not passed:
+    if len(gated) > 1:
+        report["accuracy"]["ade_increase_rel_by_model"] = increase
+    if failed:
         report["status"] = "failed"
-        report["failure"] = (
-            f"INT8 ADE {a8:.4f} m vs FP32 {a32:.4f} m: +{100 * increase:.2f} % exceeds "
-            f"--max-ade-increase {100 * max_ade_increase:.2f} % (FDE "
-            f"{acc['int8']['fde_m']:.4f} vs {acc['fp32']['fde_m']:.4f} m)")
+        report["failure"] = "; ".join(
+            f"{'INT8' if k == 'int8' else k} ADE {acc[k]['ade_m']:.4f} m vs FP32 {a32:.4f} m: "
+            f"+{100 * increase[k]:.2f} % exceeds --max-ade-increase "
+            f"{100 * max_ade_increase:.2f} % (FDE {acc[k]['fde_m']:.4f} vs "
+            f"{acc['fp32']['fde_m']:.4f} m)" for k in failed)
 
 
 def _audit(report: dict, rows: list[Artefact], files: dict, work: Path,
-           threads: int) -> list[str]:
-    """What the runtime actually runs, per file (export.json "optimized_graph"); returns the
-    INT8 files' warnings."""
-    backend = {r.file(p): r.backend for r in rows for p in PRECISIONS}
-    warn, opt = [], {}
+           threads: int) -> tuple[list[str], list[str]]:
+    """What the runtime actually runs, per file: ORT's optimized graph (export.json
+    "optimized_graph"), Vela's compilation of a TFLite file ("vela"). Returns the INT8
+    files' warnings and the extra files to keep (Vela's)."""
+    backend = {r.file(p): r.backend for r in rows for p in r.backend.precisions}
+    warn, kept = [], []
     for name in files:
         info = backend[name].audit(work / name, work / "q", threads)
         warn += info.pop("warnings") if files[name]["precision"] == "int8" else []
-        opt[name] = info
-    report["optimized_graph"] = opt
-    return warn
+        kept += info.get("files", []) if backend[name].audit_key == "vela" else []
+        report.setdefault(backend[name].audit_key, {})[name] = info
+    return warn, kept
 
 
 def _commit(work: Path, out: Path, names: list[str], artefacts: list[str]) -> None:
@@ -347,7 +416,7 @@ def format_report(r: dict) -> str:
     p = r.get("parity", {})
     lines.append("parity (max abs, m): " + ", ".join(f"{k} {v:.2e}" for k, v in p.items()))
     acc = r.get("accuracy", {})
-    for k in ("fp32", "int8", "int8_streaming", "int8_step"):
+    for k in ("fp32", "int8", "int8_streaming", "int8_step", "tflite", "tflite_step"):
         if k in acc and acc[k]["windows"]:
             lines.append(f"  {k:15s} ADE {acc[k]['ade_m']:.4f} m  FDE {acc[k]['fde_m']:.4f} m "
                          f"({acc[k]['windows']} test windows)")
@@ -361,6 +430,11 @@ def format_report(r: dict) -> str:
         if name.endswith("int8.onnx"):
             lines.append(f"  {name}: {info['int8_convs']} int8 convs, {info['float_convs']} "
                          f"float convs, {info['dequantize_linear']} DequantizeLinear left")
+    for name, v in r.get("vela", {}).items():
+        lines.append(f"  {name}: Vela {v['accelerator']} {v['system_config']}/"
+                     f"{v['memory_mode']}: {v['inference_time_ms']:.3f} ms, {v['npu_ops']} NPU "
+                     f"/ {v['cpu_ops']} CPU ops, {v['macs']:,} MACs, SRAM "
+                     f"{v['sram_used_bytes']:,} B")
     for w in r.get("warnings", []):
         lines.append(f"warning: {w}")
     if r.get("failure"):
