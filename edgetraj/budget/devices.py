@@ -190,7 +190,8 @@ def _parse(path: Path, d: dict) -> Device:
         dynamic_quantization=bool((acc or {}).get("dynamic_quantization", True)))
 
 
-OP_COSTS = ("conv_utilisation", "conv_ofm_granule", "fc_weights_per_cycle",
+OP_COSTS = ("conv_utilisation", "conv_ofm_granule", "conv_cycles_per_op",
+            "fc_weights_per_cycle", "fc_cycles_per_op",
             "encoded_bytes_per_channel", "add_cycles_per_element", "mul_cycles_per_element",
             "lut_cycles_per_op", "lut_cycles_per_element", "move_cycles_per_op",
             "move_cycles_per_element", "transpose_cycles_per_element",

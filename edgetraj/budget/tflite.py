@@ -172,6 +172,18 @@ def read_tflite(path: str | Path) -> list[Op]:
     return ops
 
 
+def read_metadata(path: str | Path) -> dict[str, bytes]:
+    """The model's metadata entries (name -> buffer bytes), e.g. edgetraj's ModelSpec."""
+    buf = Path(path).read_bytes()
+    model = _Table(buf, struct.unpack_from("<I", buf, 0)[0])
+    buffers = model.tables(4)
+    out = {}
+    for m in model.tables(6):
+        idx = m.scalar(1, "I")
+        out[m.string(0)] = bytes(buffers[idx].vector(0, "B")) if idx < len(buffers) else b""
+    return out
+
+
 # ---- counting -----------------------------------------------------------------------------
 
 def _macs(op: Op) -> tuple[int, str | None, list[int] | None]:

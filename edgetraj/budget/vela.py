@@ -53,11 +53,13 @@ def vela_ini_path() -> Path:
 
 
 def vela_version() -> str:
-    res = subprocess.run(VELA_COMMAND + ["--version"], capture_output=True, text=True)
-    if res.returncode != 0:
-        raise EdgetrajError("vela --version failed: " + (res.stderr.strip().splitlines()
-                                                         or ["Vela is not installed"])[-1])
-    return res.stdout.strip()
+    """The installed ethos-u-vela's version (what `vela --version` prints)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("ethos-u-vela")
+    except PackageNotFoundError:
+        raise EdgetrajError("Vela is not installed: pip install 'edgetraj[npu]'") from None
 
 
 def run_vela(tflite: Path, accelerator: str, out_dir: Path, system_config: str | None = None,

@@ -190,10 +190,12 @@ def npu_op_cycles(n: NodeCount, vela, mode: dict) -> float:
     weight_bytes = 0.0
     if n.kind == "conv":
         cout = _out_channels(n)
-        compute = n.macs / (mpc * c["conv_utilisation"] * min(1.0, cout / c["conv_ofm_granule"]))
+        compute = c["conv_cycles_per_op"] + n.macs / (
+            mpc * c["conv_utilisation"] * min(1.0, cout / c["conv_ofm_granule"]))
         weight_bytes = n.weight_bytes + c["encoded_bytes_per_channel"] * cout
     elif n.kind in ("matmul", "lstm"):
-        compute = max(n.macs / mpc, n.params / c["fc_weights_per_cycle"])
+        compute = c["fc_cycles_per_op"] + max(n.macs / mpc,
+                                              n.params / c["fc_weights_per_cycle"])
         weight_bytes = n.weight_bytes + c["encoded_bytes_per_channel"] * (
             (n.output_shape or [1])[-1])
     else:

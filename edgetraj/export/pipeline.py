@@ -151,7 +151,8 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
                 for k, v in report["parity"].items() if v > PARITY_TOLERANCE_M]
 
         if int8:
-            recipe = _quantization(report, data, calibration, per_channel, lstm, fc, gemm_convs)
+            recipe = _quantization(report, data, calibration, per_channel, lstm, fc, gemm_convs,
+                                   device)
             for row in rows:  # INT8: calibrate on the training split, quantize
                 if row.announce:
                     say(row.announce.format(windows=len(data.calib_idx),
@@ -310,13 +311,23 @@ def _spec(data: ExportData, row: Artefact, precision: str):
 
 
 def _quantization(report: dict, data: ExportData, calibration: str, per_channel: bool,
-                  lstm: str, fc: str, gemm_convs: bool) -> dict:
-    """The INT8 recipe for this CPU, recorded in export.json ("cpu", "quantization");
-    returns the quantizer's arguments."""
+                  lstm: str, fc: str, gemm_convs: bool, device=None) -> dict:
+    """The INT8 recipe for this CPU, or for a target `device` the one its profile names
+    (devices.INT8_RECIPES), recorded in export.json ("cpu", "quantization"); returns the
+    quantizer's arguments."""
     from edgetraj.export import quantize
 
     cpu = quantize.cpu_info()
     types = quantize.choose_types(cpu, gemm_convs)
+    if device is not None:
+        from edgetraj.budget.devices import INT8_RECIPES
+
+        r = INT8_RECIPES[device.int8_recipe]
+        types = types | {"activation_type": r["activation_type"], "weight_type": "int8",
+                         "reduce_range": r["reduce_range"],
+                         "why": f"--target {device.name}: recipe {device.int8_recipe}: "
+                                f"{r['why']} (docs/npu.md)", "gemm_convs": False,
+                         "gemm_convs_why": "not for a target device (an x86 AMX rewrite)"}
     cal = data.calibration_feeds
     h = hashlib.sha256(cal["frames"].tobytes())
     if data.odometry:
@@ -338,9 +349,11 @@ def _quantization(report: dict, data: ExportData, calibration: str, per_channel:
                "why": quantize.FC_CHOICES[fc]},
         "gemm_path_convs": {"applied": types["gemm_convs"], "why": types["gemm_convs_why"]},
     }
-    return dict(calibration=calibration, per_channel=per_channel,
-                reduce_range=types["reduce_range"], lstm=lstm, fc=fc,
-                gemm_convs=types["gemm_convs"])
+    recipe = dict(calibration=calibration, per_channel=per_channel,
+                  reduce_range=types["reduce_range"], lstm=lstm, fc=fc,
+                  gemm_convs=types["gemm_convs"])
+    # the host recipe keeps quantize_model's default activation type (uint8), as before
+    return recipe | ({"activation_type": types["activation_type"]} if device else {})
 
 
 def _summary(data: ExportData, trajectories: np.ndarray) -> dict:

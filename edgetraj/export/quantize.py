@@ -164,8 +164,9 @@ def _method(calibration: str):
 def quantize_model(fp32_path: Path, out_path: Path, inputs: dict[str, np.ndarray],
                    work: Path, calibration: str = "minmax", per_channel: bool = True,
                    reduce_range: bool = False, lstm: str = "dynamic", fc: str = "dynamic",
-                   gemm_convs: bool = False):
-    """FP32 ONNX file -> INT8 QDQ ONNX ModelProto (also written to `out_path`)."""
+                   gemm_convs: bool = False, activation_type: str = "uint8"):
+    """FP32 ONNX file -> INT8 QDQ ONNX ModelProto (also written to `out_path`).
+    `activation_type` "int8" is a device profile's s8s8 recipe (export --target)."""
     import onnx
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_dynamic, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -197,7 +198,8 @@ def quantize_model(fp32_path: Path, out_path: Path, inputs: dict[str, np.ndarray
             str(pre), str(qdq), _reader(inputs, calibration), quant_format=QuantFormat.QDQ,
             nodes_to_exclude=exclude,
             op_types_to_quantize=OP_TYPES, per_channel=per_channel, reduce_range=reduce_range,
-            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+            activation_type=QuantType.QInt8 if activation_type == "int8" else QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
             calibrate_method=_method(calibration), calibration_cache_path=cache,
             extra_options={"ActivationSymmetric": False, "WeightSymmetric": True,
                            "CalibMovingAverage": False})

@@ -203,13 +203,10 @@ def _set_metadata(model, name: str, data: bytes) -> None:
 
 def read_spec_props(path: Path) -> dict:
     """The ModelSpec props stored by `postprocess` (empty if there are none)."""
-    from ai_edge_litert import schema_py_generated as fb
+    from edgetraj.budget.tflite import read_metadata
 
-    model = fb.ModelT.InitFromPackedBuf(Path(path).read_bytes(), 0)
-    for m in model.metadata or []:
-        if m.name == SPEC_METADATA.encode():
-            return json.loads(bytes(model.buffers[m.buffer].data).decode())
-    return {}
+    data = read_metadata(path).get(SPEC_METADATA)
+    return json.loads(data.decode()) if data else {}
 
 
 def repair_16x8_inputs(model) -> int:
