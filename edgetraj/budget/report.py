@@ -94,7 +94,17 @@ def _block(r: dict, title: str) -> list[str]:
     if r["unknown_ops"]:
         lines.append(f"  UNKNOWN OPS, NOT COUNTED: {', '.join(sorted(set(r['unknown_ops'])))}"
                      " -- every figure below is a lower bound")
-    if dev["peak_int8_tops"] > 0:
+    if "time_model" in r:  # an Ethos-U profile: Vela's per-op model
+        t = r["time_model"]
+        mode = t["memory_mode"]
+        lines.append(f"  on accelerator     {_num(r['accelerator_macs'])} MACs, "
+                     f"{_num(t['npu_cycles'])} cycles at {t['core_clock_hz'] / 1e6:g} MHz "
+                     f"({t['accelerator']}, {t['system_config']}, {mode['name']}: weights in "
+                     f"{mode['weights']}, feature maps in {mode['feature_maps']}) -> "
+                     f"{_format_ms(r['accelerator_time_s'])}")
+        for why, n in r["fallback_reasons"].items():
+            lines.append(f"    not on the NPU   {n} op(s): {why}")
+    elif dev["peak_int8_tops"] > 0:
         lines.append(f"  on accelerator     {_num(r['accelerator_macs'])} MACs, "
                      f"{_num(r['accelerator_ops'])} ops at {dev['peak_int8_tops']:g} TOPS x "
                      f"{dev['utilisation']:g} -> {_format_ms(r['accelerator_time_s'])}")
