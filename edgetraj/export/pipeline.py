@@ -43,10 +43,12 @@ from edgetraj.export.artefacts import (
     Sessions,
     build_artefacts,
 )
+from edgetraj.export.backends import ONNX
 from edgetraj.runtime.model_spec import PRECISIONS
 
 PARITY_TOLERANCE_M = 1e-3  # FP32 ONNX vs torch, and streaming vs window: "tiny"
 CALIB_SEED = 0
+HOST = "host"  # the default target: this CPU's INT8 recipe, ONNX files only
 
 
 # ---- data ---------------------------------------------------------------------------------
@@ -94,21 +96,27 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
                calibration: str = "minmax", per_channel: bool = True,
                max_ade_increase: float = 0.02, streaming: bool = True, *, lstm: str = "dynamic",
                fc: str = "dynamic", threads: int = 2, gemm_convs: bool = False,
-               log=None) -> dict:
+               target: str = HOST, log=None) -> dict:
     """Export a run folder; returns the content of export.json.
 
     The accuracy gate never raises: a failing INT8 model is written and marked
     `"status": "failed"` in export.json (the CLI exits 3 on it; the user decides).
     `gemm_convs` opts into the AMX-INT8 conv rewrite (`onnx_passes.gemm_path_convs`): faster
     for a runtime on one thread, slower on two with spinning off (docs/export.md).
+    `target`: "host" (this CPU's INT8 recipe, ONNX only) or a device profile name, whose
+    `int8_recipe` the ONNX INT8 files follow; an Ethos-U profile also gets full-INT8 TFLite
+    files of the window, encoder and step, gated like the ONNX INT8 ones and compiled by Vela
+    (docs/npu.md).
     """
     say = log or (lambda m: None)
     t_start = time.perf_counter()
     run, out = Path(run), Path(out)
     _check_options(out, calib_samples, calibration, fc, lstm)
+    device = _target_device(target, int8)
     data, report = _load(run, calib_data, calib_samples, threads, say)
-    table = build_artefacts(data)
+    table = build_artefacts(data, device)
     rows = [r for r in table if streaming or not r.streaming]
+    report["target"] = _describe_target(target, device)
 
     created = not out.exists()
     try:
@@ -131,36 +139,43 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
         checks = Checks(data, fp32)
         report["parity"] = {}
         for row in rows:  # FP32: export, then check against torch / the window model
-            row.backend.export(row, work / row.file("fp32"))
-            finish(row, "fp32")
-            report["parity"] |= row.parity(checks)
+            if "fp32" in row.backend.precisions:
+                row.backend.export(row, work / row.file("fp32"))
+                finish(row, "fp32")
+                report["parity"] |= row.parity(checks)
         warn = [f"parity {k} = {v:.3g} m exceeds {PARITY_TOLERANCE_M:g} m"
                 for k, v in report["parity"].items() if v > PARITY_TOLERANCE_M]
 
         if int8:
-            recipe = _quantization(report, data, calibration, per_channel, lstm, fc, gemm_convs)
+            recipe = _quantization(report, data, calibration, per_channel, lstm, fc, gemm_convs,
+                                   device)
             for row in rows:  # INT8: calibrate on the training split, quantize
                 if row.announce:
                     say(row.announce.format(windows=len(data.calib_idx),
                                             calibration=calibration))
                 feeds = row.calibration(fp32, data.calibration_feeds)
-                model = row.backend.quantize(work / row.file("fp32"), work / row.file("int8"),
-                                             feeds, work / "q", recipe)
+                model = row.backend.quantize(row, work / row.file("fp32"),
+                                             work / row.file("int8"), feeds, work / "q", recipe)
                 finish(row, "int8", model)
             say(f"accuracy check on {len(data.test_w)} test windows")
-            _accuracy_gate(report, rows, checks, Sessions(rows, work, "int8", threads),
-                           max_ade_increase)
+            int8_sessions = Sessions(rows, work, "int8", threads)
+            _accuracy_gate(report, rows, checks, int8_sessions, max_ade_increase)
+            for row in rows:
+                if row.int8_parity:
+                    report["parity"] |= row.int8_parity(checks, int8_sessions)
             report["size_ratio_int8_fp32"] = (files[f"{WINDOW}.int8.onnx"]["bytes"]
                                               / files[f"{WINDOW}.fp32.onnx"]["bytes"])
         else:
             report["accuracy"] = {"split": "test", "windows": len(data.test_w),
                                   "fp32": _summary(data, checks.window_fp32)}
-        warn += _audit(report, rows, files, work, threads)
+        if any(r.backend.audit_key == "vela" for r in rows):
+            say(f"compiling the TFLite files with Vela for {device.name}")
+        audit_warnings, kept = _audit(report, rows, files, work, threads)
         report["files"] = files
-        report["warnings"] = warn
+        report["warnings"] = warn + audit_warnings
         report["seconds"] = round(time.perf_counter() - t_start, 2)
         write_json(work / "export.json", report)
-        _commit(work, out, list(files), [r.file(p) for r in table for p in PRECISIONS])
+        _commit(work, out, list(files) + kept, _artefact_names(table))
     except OSError as e:
         if e.filename is None:  # some writers (onnx, torch) do not say where: name the folder
             raise OSError(e.errno, e.strerror, str(out)) from None
@@ -169,9 +184,57 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
         shutil.rmtree(work, ignore_errors=True)
         if created and out.is_dir() and not any(out.iterdir()):
             out.rmdir()  # a failed first export leaves no empty folder behind
-    for w_ in warn:
+    for w_ in report["warnings"]:
         say(f"warning: {w_}")
     return json.loads((out / "export.json").read_text())
+
+
+def _target_device(target: str, int8: bool):
+    """The device profile of `target` (None for the host); an NPU target is checked for the
+    npu extra here, before any work."""
+    from edgetraj.budget.devices import load_device, shipped_devices
+
+    if target == HOST:
+        return None
+    if target not in shipped_devices():
+        raise EdgetrajError(f"--target: unknown target {target!r} (one of {HOST}, "
+                            f"{', '.join(shipped_devices())})")
+    device = load_device(target)
+    if device.vela is not None:
+        from edgetraj.export.tflite_backend import check_npu_extra
+
+        check_npu_extra()
+        if not int8:
+            raise EdgetrajError(f"--target {target}: the NPU runs INT8 only; drop --no-int8")
+    return device
+
+
+def _describe_target(target: str, device) -> dict:
+    """export.json's "target": the device, its recipe, and for an NPU the TFLite recipe,
+    the converter's and Vela's versions and the system config."""
+    if device is None:
+        return {"name": HOST}
+    out = {"name": target, "device_profile": device.source, "int8_recipe": device.int8_recipe}
+    if device.vela is not None:
+        from edgetraj.budget.vela import vela_version
+        from edgetraj.export.tflite_backend import RECIPE, versions
+
+        out |= {"tflite_recipe": RECIPE, "versions": versions(), "vela_version": vela_version(),
+                "accelerator": device.vela.accelerator,
+                "system_config": device.vela.system_config,
+                "memory_mode": device.vela.memory_mode}
+    return out
+
+
+def _artefact_names(table: list[Artefact]) -> list[str]:
+    """Every file an export may write for these stems (stale ones are removed): the ONNX
+    pair, and the TFLite file with Vela's files whatever the target."""
+    from edgetraj.export.tflite_backend import VELA_FILES
+
+    names = [r.file(p) for r in table for p in PRECISIONS if r.backend is ONNX]
+    for stem in {r.stem for r in table}:
+        names += [f"{stem}.int8.tflite"] + [f"{stem}.int8{s}" for s in VELA_FILES.values()]
+    return names
 
 
 def _check_options(out: Path, calib_samples: int, calibration: str, fc: str, lstm: str) -> None:
@@ -250,13 +313,23 @@ def _spec(data: ExportData, row: Artefact, precision: str):
 
 
 def _quantization(report: dict, data: ExportData, calibration: str, per_channel: bool,
-                  lstm: str, fc: str, gemm_convs: bool) -> dict:
-    """The INT8 recipe for this CPU, recorded in export.json ("cpu", "quantization");
-    returns the quantizer's arguments."""
+                  lstm: str, fc: str, gemm_convs: bool, device=None) -> dict:
+    """The INT8 recipe for this CPU, or for a target `device` the one its profile names
+    (devices.INT8_RECIPES), recorded in export.json ("cpu", "quantization"); returns the
+    quantizer's arguments."""
     from edgetraj.export import quantize
 
     cpu = quantize.cpu_info()
     types = quantize.choose_types(cpu, gemm_convs)
+    if device is not None:
+        from edgetraj.budget.devices import INT8_RECIPES
+
+        r = INT8_RECIPES[device.int8_recipe]
+        types = types | {"activation_type": r["activation_type"], "weight_type": "int8",
+                         "reduce_range": r["reduce_range"],
+                         "why": f"--target {device.name}: recipe {device.int8_recipe}: "
+                                f"{r['why']} (docs/npu.md)", "gemm_convs": False,
+                         "gemm_convs_why": "not for a target device (an x86 AMX rewrite)"}
     cal = data.calibration_feeds
     h = hashlib.sha256(cal["frames"].tobytes())
     if data.odometry:
@@ -278,9 +351,11 @@ def _quantization(report: dict, data: ExportData, calibration: str, per_channel:
                "why": quantize.FC_CHOICES[fc]},
         "gemm_path_convs": {"applied": types["gemm_convs"], "why": types["gemm_convs_why"]},
     }
-    return dict(calibration=calibration, per_channel=per_channel,
-                reduce_range=types["reduce_range"], lstm=lstm, fc=fc,
-                gemm_convs=types["gemm_convs"])
+    recipe = dict(calibration=calibration, per_channel=per_channel,
+                  reduce_range=types["reduce_range"], lstm=lstm, fc=fc,
+                  gemm_convs=types["gemm_convs"])
+    # the host recipe keeps quantize_model's default activation type (uint8), as before
+    return recipe | ({"activation_type": types["activation_type"]} if device else {})
 
 
 def _summary(data: ExportData, trajectories: np.ndarray) -> dict:
@@ -292,45 +367,52 @@ def _summary(data: ExportData, trajectories: np.ndarray) -> dict:
 
 def _accuracy_gate(report: dict, rows: list[Artefact], checks: Checks, int8: Sessions,
                    max_ade_increase: float) -> None:
-    """ADE/FDE of FP32 and of every INT8 path on the test split; the INT8 window model
-    fails the gate when its ADE exceeds FP32's by more than `max_ade_increase` (relative)."""
+    """ADE/FDE of FP32 and of every INT8 path on the test split; the gated ones (the INT8
+    window, and for an NPU target its TFLite window and step) fail the gate when their ADE
+    exceeds FP32's by more than `max_ade_increase` (relative)."""
     data = checks.data
     pred = {"fp32": checks.window_fp32}
     for row in rows:
         if row.accuracy_key:
             pred[row.accuracy_key] = row.trajectories(int8, data.test_feeds)
-    diff = np.abs(pred["int8"] - pred["fp32"])
-    report["parity"]["int8_vs_fp32_max_abs_m"] = float(diff.max())
-    report["parity"]["int8_vs_fp32_mean_abs_m"] = float(diff.mean())
+    gated = [r.accuracy_key for r in rows if r.gated]
+    for key in gated:  # "int8_vs_fp32_max_abs_m", "tflite_vs_fp32_max_abs_m", ...
+        diff = np.abs(pred[key] - pred["fp32"])
+        report["parity"][f"{key}_vs_fp32_max_abs_m"] = float(diff.max())
+        report["parity"][f"{key}_vs_fp32_mean_abs_m"] = float(diff.mean())
     acc = {k: _summary(data, v) for k, v in pred.items()}
-    a32, a8 = acc["fp32"]["ade_m"], acc["int8"]["ade_m"]
-    increase = (a8 - a32) / max(a32, 1e-9)
-    passed = bool(increase <= max_ade_increase)
+    a32 = acc["fp32"]["ade_m"]
+    increase = {k: (acc[k]["ade_m"] - a32) / max(a32, 1e-9) for k in gated}
+    failed = [k for k in gated if not increase[k] <= max_ade_increase]
     report["accuracy"] = {
         "split": "test", "windows": len(data.test_w), **acc,
-        "ade_increase_rel": increase, "max_ade_increase_rel": max_ade_increase,
-        "passed": passed,
+        "ade_increase_rel": increase["int8"], "max_ade_increase_rel": max_ade_increase,
+        "passed": not failed,
     }
-    if not passed:
+    if len(gated) > 1:
+        report["accuracy"]["ade_increase_rel_by_model"] = increase
+    if failed:
         report["status"] = "failed"
-        report["failure"] = (
-            f"INT8 ADE {a8:.4f} m vs FP32 {a32:.4f} m: +{100 * increase:.2f} % exceeds "
-            f"--max-ade-increase {100 * max_ade_increase:.2f} % (FDE "
-            f"{acc['int8']['fde_m']:.4f} vs {acc['fp32']['fde_m']:.4f} m)")
+        report["failure"] = "; ".join(
+            f"{'INT8' if k == 'int8' else k} ADE {acc[k]['ade_m']:.4f} m vs FP32 {a32:.4f} m: "
+            f"+{100 * increase[k]:.2f} % exceeds --max-ade-increase "
+            f"{100 * max_ade_increase:.2f} % (FDE {acc[k]['fde_m']:.4f} vs "
+            f"{acc['fp32']['fde_m']:.4f} m)" for k in failed)
 
 
 def _audit(report: dict, rows: list[Artefact], files: dict, work: Path,
-           threads: int) -> list[str]:
-    """What the runtime actually runs, per file (export.json "optimized_graph"); returns the
-    INT8 files' warnings."""
-    backend = {r.file(p): r.backend for r in rows for p in PRECISIONS}
-    warn, opt = [], {}
+           threads: int) -> tuple[list[str], list[str]]:
+    """What the runtime actually runs, per file: ORT's optimized graph (export.json
+    "optimized_graph"), Vela's compilation of a TFLite file ("vela"). Returns the INT8
+    files' warnings and the extra files to keep (Vela's)."""
+    backend = {r.file(p): r.backend for r in rows for p in r.backend.precisions}
+    warn, kept = [], []
     for name in files:
         info = backend[name].audit(work / name, work / "q", threads)
         warn += info.pop("warnings") if files[name]["precision"] == "int8" else []
-        opt[name] = info
-    report["optimized_graph"] = opt
-    return warn
+        kept += info.get("files", []) if backend[name].audit_key == "vela" else []
+        report.setdefault(backend[name].audit_key, {})[name] = info
+    return warn, kept
 
 
 def _commit(work: Path, out: Path, names: list[str], artefacts: list[str]) -> None:
@@ -349,7 +431,7 @@ def format_report(r: dict) -> str:
     p = r.get("parity", {})
     lines.append("parity (max abs, m): " + ", ".join(f"{k} {v:.2e}" for k, v in p.items()))
     acc = r.get("accuracy", {})
-    for k in ("fp32", "int8", "int8_streaming", "int8_step"):
+    for k in ("fp32", "int8", "int8_streaming", "int8_step", "tflite", "tflite_step"):
         if k in acc and acc[k]["windows"]:
             lines.append(f"  {k:15s} ADE {acc[k]['ade_m']:.4f} m  FDE {acc[k]['fde_m']:.4f} m "
                          f"({acc[k]['windows']} test windows)")
@@ -363,6 +445,11 @@ def format_report(r: dict) -> str:
         if name.endswith("int8.onnx"):
             lines.append(f"  {name}: {info['int8_convs']} int8 convs, {info['float_convs']} "
                          f"float convs, {info['dequantize_linear']} DequantizeLinear left")
+    for name, v in r.get("vela", {}).items():
+        lines.append(f"  {name}: Vela {v['accelerator']} {v['system_config']}/"
+                     f"{v['memory_mode']}: {v['inference_time_ms']:.3f} ms, {v['npu_ops']} NPU "
+                     f"/ {v['cpu_ops']} CPU ops, {v['macs']:,} MACs, SRAM "
+                     f"{v['sram_used_bytes']:,} B")
     for w in r.get("warnings", []):
         lines.append(f"warning: {w}")
     if r.get("failure"):
