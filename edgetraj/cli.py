@@ -188,8 +188,8 @@ def bench(models, streaming, torch_run, openvino, data, threads, warmup, runs, b
 
 
 @cli.command("budget")
-@click.option("--model", "model", required=True, type=click.Path(), metavar="MODEL.onnx",
-              help="ONNX model to count (window or step model).")
+@click.option("--model", "model", required=True, type=click.Path(), metavar="MODEL",
+              help="ONNX or .tflite model to count (window, step or encoder model).")
 @_streaming_option("Also cost one frame of this encoder + temporal head pair; its verdict "
                    "then decides.")
 @click.option("--device", default="generic-npu-1tops", show_default=True,
@@ -206,9 +206,12 @@ def bench(models, streaming, torch_run, openvino, data, threads, warmup, runs, b
               help="Count ops without a handler as unknown (with a warning) instead of failing.")
 @click.option("--max-bytes", type=int, default=2 * 1024**3, show_default=True,
               help="Refuse model files larger than this.")
+@click.option("--memory-mode", default=None, metavar="MODE",
+              help="Ethos-U: a Vela memory mode of the profile (U55 Shared_Sram|Sram_Only; "
+                   "U65 Dedicated_Sram_384KB|Shared_Sram|Sram_Only; default: the profile's).")
 @_json_option
 def budget_cmd(model, streaming, device, fps, batch, dims, per_layer, allow_unknown, max_bytes,
-               as_json):
+               memory_mode, as_json):
     """Count MACs/ops of an ONNX model and judge it against a device at a frame rate.
 
     Over budget is exit code 3; the message says which limit."""
@@ -225,7 +228,7 @@ def budget_cmd(model, streaming, device, fps, batch, dims, per_layer, allow_unkn
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # unknown ops are reported below, loudly, once
         r = budget(model, device, fps, batch, parsed, allow_unknown, max_bytes, streaming,
-                   per_layer)
+                   per_layer, memory_mode=memory_mode)
     unknown = sorted(set(r["unknown_ops"] + r.get("streaming", {}).get("unknown_ops", [])))
     if unknown:
         click.echo(f"edgetraj: WARNING: operators without a counting handler were NOT counted: "
@@ -265,9 +268,13 @@ def budget_cmd(model, streaming, device, fps, batch, dims, per_layer, allow_unkn
 @click.option("--gemm-convs/--no-gemm-convs", default=False, show_default=True,
               help="INT8 models: AMX-INT8 conv path (faster under load or on 1 thread; "
                    "slower on a quiet machine at 2 threads, docs/export.md).")
+@click.option("--target", default="host", show_default=True, metavar="host|DEVICE",
+              help="host: this CPU's INT8 recipe; a device profile (e.g. ethos-u55-256): its "
+                   "recipe, and for Ethos-U also full-INT8 TFLite compiled by Vela (the 'npu' "
+                   "extra, docs/npu.md).")
 @_json_option
 def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
-           max_ade_increase, streaming_models, lstm, fc, gemm_convs, as_json):
+           max_ade_increase, streaming_models, lstm, fc, gemm_convs, target, as_json):
     """ONNX export (FP32 and INT8) with parity checks and the INT8 accuracy gate.
 
     A failed gate is exit code 3; the files are kept and export.json says "failed"."""
@@ -276,7 +283,7 @@ def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
     r = export_run(run, out, int8=int8, calib_data=calib_data, calib_samples=calib_samples,
                    calibration=calibration, per_channel=per_channel,
                    max_ade_increase=max_ade_increase, streaming=streaming_models, lstm=lstm,
-                   fc=fc, gemm_convs=gemm_convs, log=_note)
+                   fc=fc, gemm_convs=gemm_convs, target=target, log=_note)
     _print_result(r, as_json, format_report)
     if r["status"] != "ok":
         raise EdgetrajError(f"{out}/export.json: {r['failure']} (files kept, marked failed)",
