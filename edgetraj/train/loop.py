@@ -15,6 +15,7 @@ import io
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -134,10 +135,12 @@ class _Progress:
 
 
 def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
-          progress: bool = True, log=print, mine=()) -> dict:
+          progress: bool = True, log=print, mine=(),
+          on_epoch: Callable[[dict], None] | None = None) -> dict:
     """Train a model on the recordings' train split; returns the run summary (run.json).
     `mine`: more recordings, of which only the zebra-approach windows are trained on
-    (edgetraj.data.dataset.zebra_approach)."""
+    (edgetraj.data.dataset.zebra_approach). `on_epoch(row)`: called after each epoch's
+    checkpoint is written, with its metrics as numbers (a sweep's scheduler reads them)."""
     out = Path(out)
     cfg = _run_config(out, cfg, resume, log)
     set_determinism(cfg.train.seed, cfg.train.threads)
@@ -180,6 +183,9 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
             bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_loss:.3f}", ade=f"{val_ade:.2f}m")
         else:
             log(f"epoch {epoch}: train {train_loss:.4f}  val {val_loss:.4f}  val ADE {val_ade:.3f} m")
+        if on_epoch is not None:
+            on_epoch({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
+                      "val_ade_m": val_ade, "lr": lr})
         if state.stale >= cfg.train.patience:
             log(f"early stop at epoch {epoch}: no val improvement for {state.stale} epochs")
             break
