@@ -23,10 +23,11 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 	$(BIN)/python benchmarks/ci_latency.py
 
-# Many drives on Ray: installs the scale extra (pinned by constraints.txt), runs its tests.
+# Many drives and sweeps on Ray: installs the scale and sweep extras (pinned by
+# constraints.txt), runs their tests.
 test-scale: $(STAMP)
-	$(BIN)/pip install -q -c constraints.txt -e '.[scale]'
-	$(BIN)/python -m pytest -q tests/test_scale.py tests/test_frame_store.py
+	$(BIN)/pip install -q -c constraints.txt -e '.[scale,sweep]'
+	$(BIN)/python -m pytest -q tests/test_scale.py tests/test_frame_store.py tests/test_sweep.py
 
 bench: $(STAMP)
 	$(BIN)/pip install -q -c constraints.txt -e '.[bench]'
