@@ -65,6 +65,11 @@ def run_sweep(data, space: str | Path, trials: int, device: str, fps: float = 10
             f"{fps:g} fps, {max_concurrent} at a time (ray {session.address}, "
             f"{session.cpus} CPUs)")
         grid = _fit(out, settings, meta, resume, log)
+        unfinished = _unfinished(out / TUNE_DIR, trials)
+    if unfinished:
+        log(f"sweep {out}: interrupted with {unfinished} of {trials} trials unfinished; "
+            "continue it with resume=True (edgetraj sweep --resume)")
+        raise KeyboardInterrupt
     rows = sorted((trial_row(_trial_id(r), r.config, r.metrics, _error_line(r.error),
                              settings.space) for r in grid),
                   key=lambda row: (row["started"] is None, row["started"] or 0, row["trial"]))
@@ -202,6 +207,15 @@ def make_searcher(space: Space, seed: int, first_trials: list[dict] | None = Non
     _, _, OptunaSearch = _import_tune()
     return OptunaSearch(space=space.distributions(), metric="objective", mode="min",
                         seed=seed, points_to_evaluate=first_trials or None)
+
+
+def _unfinished(path: Path, trials: int) -> int:
+    """How many trials the saved experiment state has not finished. Tune ends a run on
+    ctrl-C as if it were done; its saved state still says which trials will resume."""
+    from ray.tune import ExperimentAnalysis
+
+    saved = ExperimentAnalysis(str(path)).trials
+    return trials - sum(t.status in ("TERMINATED", "ERROR") for t in saved)
 
 
 def _trainable(settings: TrialSettings, trials_dir: str):
