@@ -265,3 +265,17 @@ def test_config_toml_round_trip_of_every_field(tmp_path):
 def test_pareto_front_keeps_the_points_nothing_beats():
     pts = [(1.0, 0.9), (2.0, 0.5), (3.0, 0.6), (4.0, 0.4), (0.5, 1.2)]
     assert pareto_front(pts) == [(0.5, 1.2), (1.0, 0.9), (2.0, 0.5), (4.0, 0.4)]
+
+
+def test_a_row_without_its_final_report_was_stopped_by_asha(sweep_inputs):
+    from edgetraj.scale.sweep_results import trial_row
+
+    space = load_space(sweep_inputs / "space.toml")
+    drawn = space.encode_point(FIRST_TRIALS[0])
+    epoch_report = {"status": "training", "final": False, "epoch": 1, "val_ade_m": 0.5,
+                    "macs": 10, "objective": 0.5}
+    row = trial_row("t1", drawn, epoch_report, None, space)
+    assert row["status"] == "stopped" and row["val_ade_m"] == 0.5 and row["feasible"] is None
+    assert row["config"]["model"]["prior"] == "cca"
+    lost = trial_row("t2", drawn, None, "RayActorError: the actor died", space)
+    assert lost["status"] == "failed" and lost["error"] == "RayActorError: the actor died"
