@@ -18,6 +18,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -164,20 +165,24 @@ class _Progress:
 
 
 def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
-          progress: bool = True, log=print, mine=()) -> dict:
+          progress: bool = True, log=print, mine=(),
+          on_epoch: Callable[[dict], None] | None = None) -> dict:
     """Train a model on the recordings' train split; returns the run summary (run.json).
     `mine`: more recordings, of which only the zebra-approach windows are trained on
-    (edgetraj.data.dataset.zebra_approach). The run folder is resumable after every epoch,
-    or removed when this call fails before one ended (edgetraj.train.run_folder)."""
+    (edgetraj.data.dataset.zebra_approach). `on_epoch(row)`: called after each epoch's
+    checkpoint is written, with its metrics as numbers (a sweep's scheduler reads them). The
+    run folder is resumable after every epoch, or removed when this call fails before one
+    ended (edgetraj.train.run_folder)."""
     folder, cfg = open_run_folder(Path(out), cfg, resume, log)
     try:
-        return _train(folder, data_paths, cfg, progress, log, mine)
+        return _train(folder, data_paths, cfg, progress, log, mine, on_epoch)
     except BaseException:
         folder.discard_if_unfinished()
         raise
 
 
-def _train(folder: RunFolder, data_paths, cfg: Config, progress: bool, log, mine) -> dict:
+def _train(folder: RunFolder, data_paths, cfg: Config, progress: bool, log, mine,
+           on_epoch) -> dict:
     out = folder.path
     set_determinism(cfg.train.seed, cfg.train.threads)
     ds = load_dataset(data_paths, cfg.data, progress=progress, mine=mine)
@@ -225,6 +230,9 @@ def _train(folder: RunFolder, data_paths, cfg: Config, progress: bool, log, mine
             bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_loss:.3f}", ade=f"{val_ade:.2f}m")
         else:
             log(f"epoch {epoch}: train {train_loss:.4f}  val {val_loss:.4f}  val ADE {val_ade:.3f} m")
+        if on_epoch is not None:
+            on_epoch({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
+                      "val_ade_m": val_ade, "lr": lr})
         if state.stale >= cfg.train.patience:
             log(f"early stop at epoch {epoch}: no val improvement for {state.stale} epochs")
             break
