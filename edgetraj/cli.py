@@ -524,6 +524,40 @@ def report(run, data, int8_model, out, as_json):
         _note("no speed profile: the test split has no window in which the ego stops")
 
 
+@cli.command()
+@_recordings_option
+@click.option("--space", default="paper", show_default=True, metavar="paper|SPACE.toml",
+              help="Search space: the paper's table (paper) or a space file (docs/sweep.md).")
+@click.option("--trials", type=click.IntRange(1), required=True, help="Trials to run.")
+@click.option("--device", required=True, metavar="PROFILE",
+              help="Device profile a trial's INT8 model must fit (a shipped name or a .toml).")
+@click.option("--fps", type=float, default=10.0, show_default=True,
+              help="Frame rate the device must sustain.")
+@click.option("--out", default="sweep", show_default=True, type=click.Path(), metavar="SWEEP",
+              help="Folder for trials.csv/.json, pareto.png, best.toml, test.json.")
+@click.option("--address", default=None, metavar="ADDR",
+              help="Ray cluster (HOST:PORT, ray://HOST:PORT, auto); default: this machine.")
+@click.option("--max-concurrent", type=click.IntRange(1), default=2, show_default=True,
+              help="Trials at a time.")
+@click.option("--epochs", type=click.IntRange(1), default=None,
+              help="Fix train.epochs for every trial (a quick pass over a space).")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seeds the searcher and the trials' training.")
+@click.option("--resume", is_flag=True, help="Continue the sweep in --out.")
+@click.option("--quiet", is_flag=True, help="No line per finished trial.")
+@_json_option
+def sweep(data, space, trials, device, fps, out, address, max_concurrent, epochs, seed, resume,
+          quiet, as_json):
+    """Hyperparameter search on Ray Tune (ASHA + Optuna) for the most accurate model that fits
+    a device (the 'sweep' extra); test numbers never steer it."""
+    from edgetraj.scale.sweep import format_summary, run_sweep
+
+    result = run_sweep(list(data), space, trials, device, fps=fps, out=out, address=address,
+                       resume=resume, max_concurrent=max_concurrent, seed=seed, epochs=epochs,
+                       log=(lambda m: None) if quiet else _note)
+    _print_result(result, as_json, format_summary)
+
+
 def main() -> None:
     cli(prog_name="edgetraj")
 

@@ -49,9 +49,9 @@ def conv_model(path):
 
 # --- the grammar, from the command objects ----------------------------------------------
 
-def test_all_ten_verbs_are_checked():
+def test_all_eleven_verbs_are_checked():
     assert VERBS == ["ablate", "bench", "budget", "evaluate", "export", "inspect", "predict",
-                     "report", "simulate", "train"]
+                     "report", "simulate", "sweep", "train"]
 
 
 @pytest.mark.parametrize("verb", VERBS)

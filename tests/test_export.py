@@ -357,11 +357,12 @@ def test_bad_run_folders_exit_2(trained_run, tmp_path):
 def test_calibration_frames_of_wrong_size_exit_2(trained_run, tmp_path):
     from conftest import write_synthetic_recording
 
-    rec = write_synthetic_recording(tmp_path / "small", n_frames=12, image_size=(640, 480))
+    # any 4:3 size is a camera frame (docs/format.md); 640x400 is not one
+    rec = write_synthetic_recording(tmp_path / "small", n_frames=12, image_size=(640, 400))
     res = _cli("export", "--run", str(trained_run), "--out", str(tmp_path / "o"), "--int8",
                "--calib-data", str(rec))
     assert res.exit_code == 2, res.output
-    assert "640x480" in res.output and "800x600" in res.output
+    assert "640x400 is not 4:3" in res.output and "(row 0)" in res.output
     assert not (tmp_path / "o").exists()
 
 
