@@ -185,3 +185,29 @@ def test_cli_predict(synthetic_recording, tmp_path, handmade_model):
                             str(synthetic_recording), "--out", str(tmp_path / "o"),
                             "--overwrite", "--every", "5"])
     assert r.exit_code == 0 and "16 PNGs" in r.output
+
+
+def test_prefetch_gives_the_same_output_and_the_same_error_row(exported_dir, recording_copy,
+                                                              tmp_path):
+    """Decoding ahead on a second thread changes nothing a user sees: the same files, byte
+    for byte, and a corrupt frame is the same one-line error at its own row."""
+    from edgetraj.errors import EdgetrajError
+    from edgetraj.runtime.predict import predict_recording
+
+    model = exported_dir / "model.int8.onnx"
+    outs = {}
+    for ahead in (0, 8):
+        out = tmp_path / f"p{ahead}"
+        predict_recording(model, recording_copy, out, every=5, prefetch=ahead)
+        outs[ahead] = {f.name: f.read_bytes() for f in sorted(out.rglob("*")) if f.is_file()}
+        outs[ahead]["predictions.json"] = json.loads(outs[ahead]["predictions.json"])
+        assert outs[ahead]["predictions.json"].pop("out") == str(out)
+    assert outs[0] == outs[8] and len(outs[0]["predictions.json"]["per_frame"]) > 10
+    (recording_copy / "30.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    messages = []
+    for ahead in (0, 8):
+        with pytest.raises(EdgetrajError) as e:
+            predict_recording(model, recording_copy, tmp_path / f"bad{ahead}", prefetch=ahead)
+        messages.append(str(e.value))
+        assert not (tmp_path / f"bad{ahead}").exists()
+    assert messages[0] == messages[1] and "(row 30)" in messages[0]
