@@ -123,17 +123,17 @@ def _streaming_option(help: str, multiple: bool = False):
 @_json_option
 def inspect(data, quick, as_json):
     """Summarise a recording and list every problem found, with its row."""
-    from edgetraj.data.inspect_recording import format_report, inspect_recording
+    from edgetraj.data.inspect_recording import format_inspection, inspect_recording
     from edgetraj.data.manifest import expand_recordings, is_dataset
 
     if not is_dataset(data):
         report = inspect_recording(data, quick=quick)
-        _print_result(report, as_json, format_report)
+        _print_result(report, as_json, format_inspection)
         if not report["usable"]:
             raise EdgetrajError(f"{report['table']}: not usable: {report['fatal'][0]}")
         return
     reports = [inspect_recording(p, quick=quick) for p in expand_recordings([data])]
-    _print_result(reports, as_json, lambda rs: "\n\n".join(format_report(r) for r in rs))
+    _print_result(reports, as_json, lambda rs: "\n\n".join(format_inspection(r) for r in rs))
     bad = [r for r in reports if not r["usable"]]
     if bad:
         raise EdgetrajError(f"{data}: {len(bad)} of {len(reports)} drives not usable, first "
@@ -217,7 +217,7 @@ def budget_cmd(model, streaming, device, fps, batch, dims, per_layer, allow_unkn
     Over budget is exit code 3; the message says which limit."""
     import warnings
 
-    from edgetraj.budget import budget, format_report
+    from edgetraj.budget import budget, format_budget
 
     parsed = {}
     for d in dims:
@@ -233,7 +233,7 @@ def budget_cmd(model, streaming, device, fps, batch, dims, per_layer, allow_unkn
     if unknown:
         click.echo(f"edgetraj: WARNING: operators without a counting handler were NOT counted: "
                    f"{', '.join(unknown)}; the figures are lower bounds", err=True)
-    _print_result(r, as_json, format_report)
+    _print_result(r, as_json, format_budget)
     if not r["within_budget_overall"]:
         part = r["streaming"] if r["decided_by"] == "streaming" else r
         raise EdgetrajError(f"{model}: over budget on {r['device']} at {fps:g} fps "
@@ -278,13 +278,13 @@ def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
     """ONNX export (FP32 and INT8) with parity checks and the INT8 accuracy gate.
 
     A failed gate is exit code 3; the files are kept and export.json says "failed"."""
-    from edgetraj.export.pipeline import export_run, format_report
+    from edgetraj.export.pipeline import export_run, format_export
 
     r = export_run(run, out, int8=int8, calib_data=calib_data, calib_samples=calib_samples,
                    calibration=calibration, per_channel=per_channel,
                    max_ade_increase=max_ade_increase, streaming=streaming_models, lstm=lstm,
                    fc=fc, gemm_convs=gemm_convs, target=target, log=_note)
-    _print_result(r, as_json, format_report)
+    _print_result(r, as_json, format_export)
     if r["status"] != "ok":
         raise EdgetrajError(f"{out}/export.json: {r['failure']} (files kept, marked failed)",
                             exit_code=EXIT_VERDICT_FAILED)

@@ -17,9 +17,9 @@ from edgetraj.budget.counter import count_model
 from edgetraj.budget.devices import DEFAULT_DEVICE, Device, load_device, shipped_devices
 from edgetraj.budget.graph import Ctx
 from edgetraj.budget.handlers import HANDLERS, Handler, register_handler
-from edgetraj.budget.report import budget, format_report
+from edgetraj.budget.report import budget, format_budget
 from edgetraj.budget.verdict import combine, verdict
 
 __all__ = ["CONVENTION", "DEFAULT_DEVICE", "HANDLERS", "Cost", "Count", "Ctx", "Device",
-           "Handler", "NodeCount", "budget", "combine", "count_model", "format_report",
+           "Handler", "NodeCount", "budget", "combine", "count_model", "format_budget",
            "load_device", "register_handler", "shipped_devices", "verdict"]

@@ -141,7 +141,7 @@ def _table(layers: list[dict]) -> list[str]:
     return lines
 
 
-def format_report(r: dict) -> str:
+def format_budget(r: dict) -> str:
     dev = r["device_profile"]
     lines = [f"convention: {CONVENTION}",
              f"device: {dev['name']}: {dev['description']} ({dev['source']})", ""]

@@ -167,7 +167,7 @@ def _tag_counts(tags) -> dict | None:
     return {t: c.get(t, 0) for t in TAGS} | {t: n for t, n in c.items() if t not in TAGS}
 
 
-def format_report(r: dict) -> str:
+def format_inspection(r: dict) -> str:
     def s(d, unit, prec=2):
         if d["min"] is None:
             return "n/a"

@@ -426,7 +426,7 @@ def _commit(work: Path, out: Path, names: list[str], artefacts: list[str]) -> No
     os.replace(work / "export.json", out / "export.json")
 
 
-def format_report(r: dict) -> str:
+def format_export(r: dict) -> str:
     lines = [f"export {r['status']}: {', '.join(r['files'])}"]
     p = r.get("parity", {})
     lines.append("parity (max abs, m): " + ", ".join(f"{k} {v:.2e}" for k, v in p.items()))
