@@ -1,24 +1,25 @@
-"""What bench reads from a model besides its graph: the edgetraj metadata and the concrete
-shape of an input. The one place that does, so that it can switch to the torch-free
-ModelSpec (edgetraj/runtime/model_spec.py) when that lands."""
+"""What bench reads from a model besides its graph: the edgetraj metadata, parsed by the
+model contract (edgetraj/runtime/model_spec.py, ModelSpec), and the concrete shape of an
+input. The one place in bench that does."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
 from edgetraj.errors import EdgetrajError
+from edgetraj.runtime.model_spec import PREFIX, ModelSpec
 
 # an image input's dims after the batch: metadata keys where they may be symbolic, else sizes
-FRAME_DIMS = ("edgetraj.image_height", "edgetraj.image_width", 3)
-WINDOW_DIMS = ("edgetraj.n_past", *FRAME_DIMS)
+FRAME_DIMS = (PREFIX + "image_height", PREFIX + "image_width", 3)
+WINDOW_DIMS = (PREFIX + "n_past", *FRAME_DIMS)
 
 
-def metadata(sess) -> dict:
-    """The export's custom metadata (edgetraj.kind, .precision, .n_past, ...), or {}."""
-    try:
-        return dict(sess.get_modelmeta().custom_metadata_map)
-    except Exception:
-        return {}
+def metadata(sess, where: str = "model") -> dict:
+    """The export's metadata as ModelSpec reads it (edgetraj.kind, .precision, .n_past, ...;
+    broken metadata is one line naming the file), or {} for a model without any (a foreign
+    ONNX file bench may still time)."""
+    spec = ModelSpec.from_session(sess, where, missing_ok=True)
+    return {} if spec is None else spec.to_props()
 
 
 def meta_int(meta: dict, key: str) -> int | None:
