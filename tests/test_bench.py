@@ -195,7 +195,10 @@ STAT_KEYS = {"p50_ms", "p90_ms", "p99_ms", "mean_ms", "std_ms", "min_ms", "max_m
 def test_result_keys_and_environment(models):
     r = run_bench([models["model.int8"]], threads=1, batch=2, **FAST,
                   streaming=(models["encoder.int8"], models["temporal.int8"]))
-    assert set(r) == {"models", "reference", "skipped", "settings", "memory", "environment"}
+    assert set(r) == {"models", "reference", "skipped", "settings", "memory", "environment",
+                      "e2e", "fastest_runtime"}
+    assert r["e2e"] == []  # no --e2e asked for
+    assert list(r["fastest_runtime"]) == [str(models["model.int8"])]  # streaming: no path
     for m in r["models"]:
         assert STAT_KEYS <= set(m) and m["runs"] == FAST["runs"]
         assert m["p50_ms"] <= m["p90_ms"] <= m["p99_ms"] and m["min_ms"] <= m["p50_ms"]
@@ -413,7 +416,7 @@ def test_openvino_is_skipped_with_a_note_or_run(models, odd_models):
         assert "skipped" in format_table(r)
     else:
         assert r["models"][1]["kind"] == "openvino" and r["models"][1]["runs"] == FAST["runs"]
-        assert r["models"][1]["input_shape"] == r["models"][0]["input_shape"]
+        assert r["models"][1]["input_shapes"]["frames"] == r["models"][0]["input_shape"]
         with pytest.raises(EdgetrajError, match="not a window model"):
             run_bench([], openvino=[odd_models["float_input"]], **FAST)
 

@@ -3,6 +3,8 @@ the settings and environment the figures were measured under."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 _COLUMNS = (("p50 ms", "p50_ms"), ("p90 ms", "p90_ms"), ("p99 ms", "p99_ms"),
             ("mean ms", "mean_ms"), ("std ms", "std_ms"), ("min ms", "min_ms"),
             ("runs", "runs"), ("per s", "throughput_per_s"), ("p50 ratio", "ratio_p50"),
@@ -36,6 +38,25 @@ def _summary_lines(result: dict) -> list[str]:
         f"median over rounds of this run's time / its time in the same round",
     ]
     lines += [f"skipped {k['name']}: {k['reason']}" for k in result["skipped"]]
+    return lines + _conclusion_lines(result)
+
+
+def _conclusion_lines(result: dict) -> list[str]:
+    """The e2e ratios and the fastest runtime per model (absent keys: an older result)."""
+    lines = [f"end to end: {e['push']} p50 {e['push_p50_ms']:.3f} ms = {e['ratio_p50']:.2f}x "
+             f"{e['model']} ({e['model_p50_ms']:.3f} ms; round ratio "
+             f"{e['ratio_per_round_median']:.2f}; goal <= {e['goal_ratio']}x: "
+             f"{'met' if e['met'] else 'NOT met'}); split: preprocess {e['preprocess_p50_ms']:.3f}"
+             f" ms ({e['preprocess_to_model_p50']:.2f}x the model), model "
+             f"{e['model_p50_ms']:.3f} ms, rest {e['rest_p50_ms']:+.3f} ms"
+             for e in result.get("e2e", [])]
+    for path, f in result.get("fastest_runtime", {}).items():
+        others = ", ".join(f"{n} {v:.3f} ms" for n, v in f["candidates"].items()
+                           if n != f["runner"])
+        lines.append(f"fastest runtime on this host for {Path(path).name}: {f['runtime']} "
+                     f"({f['runner']}, p50 {f['p50_ms']:.3f} ms"
+                     + (f"; {others}, {f['runner_up_ratio_p50']:.2f}x slower)" if others
+                        else "; the only runtime timed)"))
     return lines
 
 

@@ -29,17 +29,24 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from edgetraj.bench.e2e import e2e_runner, preprocess_runner
 from edgetraj.bench.environment import environment
 from edgetraj.bench.format import format_markdown, format_table
 from edgetraj.bench.inputs import SEED, InputPool
+from edgetraj.bench.ov_runner import openvino_runner
 from edgetraj.bench.pinning import pin_cores, pin_process, restore_affinity, threads_on
-from edgetraj.bench.runners import openvino_runner, streaming_runner, window_runner
+from edgetraj.bench.runners import streaming_runner, window_runner
 from edgetraj.bench.stats import latency_stats, per_round_ratio_median
+from edgetraj.bench.summary import e2e_summary, fastest_runtimes
 from edgetraj.bench.timing import Runner, interleave
 from edgetraj.errors import EdgetrajError
 
 # run_bench's callers format its result and write `extra` factories (pool -> Runner)
 __all__ = ["InputPool", "Runner", "format_markdown", "format_table", "run_bench"]
+
+# ORT window and step models through IO binding (BoundSession) or `sess.run` by default:
+# see docs/bench.md, "ORT at its best" (measured side by side: no faster beyond noise).
+ORT_IO_BINDING = False
 
 
 def _streaming_pairs(streaming) -> list[tuple]:
@@ -58,15 +65,22 @@ def _streaming_pairs(streaming) -> list[tuple]:
 def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup: int = 50,
               runs: int = 500, batch: int = 1, streaming=None, extra=(), data=None,
               progress: bool = False, openvino: Sequence[str | os.PathLike] = (),
-              spinning: bool | None = None) -> dict:
-    """Benchmark window models (and optionally streaming pairs, OpenVINO on ONNX files, and
-    `extra` runner factories, each `f(threads, batch, pool) -> Runner`: the torch eager model
-    is one, train/torch_bench.py, so this module never imports torch) interleaved on
-    `threads` pinned cores.
+              spinning: bool | None = None, e2e: Sequence = (),
+              openvino_hint: str = "auto", io_binding: bool = ORT_IO_BINDING) -> dict:
+    """Benchmark window and step models (and optionally streaming pairs, OpenVINO on ONNX
+    files, the Predictor end to end, and `extra` runner factories, each
+    `f(threads, batch, pool) -> Runner`: the torch eager model is one,
+    train/torch_bench.py, so this module never imports torch) interleaved on `threads`
+    pinned cores.
 
     `streaming` is one (encoder, temporal) pair or a list of pairs. `spinning` None means
     the Predictor's default, ORT thread spinning off (spinning bought ~20 % p50 only on an
     idle machine and cost a 3x longer p90, and under load even the p50, see docs/bench.md).
+    `e2e` lists models (a path, or an (encoder, temporal) pair) to time through
+    `Predictor.push` on camera-size frames, each beside the model alone and
+    `preprocess_frame` alone (bench/e2e.py). `openvino_hint` is "auto" (the faster of
+    LATENCY and none), "latency" or "none" (bench/ov_runner.py); `io_binding` runs the ORT
+    window and step models through IO binding instead of `sess.run`.
     Returns a JSON-ready dict (see docs/bench.md for the keys).
     """
     for name, v, lo in (("--warmup", warmup, 0), ("--runs", runs, 1), ("--batch", batch, 1)):
@@ -74,16 +88,21 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
             raise EdgetrajError(f"{name} {v}: must be a whole number >= {lo}")
     models, openvino = [os.fspath(m) for m in models], [os.fspath(m) for m in openvino]
     pairs = _streaming_pairs(streaming)
-    if not (models or pairs or extra or openvino):
-        raise EdgetrajError("nothing to benchmark: give MODEL.onnx, --streaming or --torch")
+    e2e = [os.fspath(m) if isinstance(m, (str, os.PathLike)) else tuple(m) for m in e2e]
+    if not (models or pairs or extra or openvino or e2e):
+        raise EdgetrajError("nothing to benchmark: give MODEL.onnx, --streaming, --e2e or "
+                            "--torch")
     cores = pin_cores(threads)
     if spinning is None:
         spinning = False
     before = pin_process(cores)
     pool = InputPool(batch, data)
+    ort = {"threads": threads, "batch": batch, "pool": pool, "spinning": spinning,
+           "io_binding": io_binding}
     try:
-        runners, skipped = _make_runners(models, openvino, pairs, extra, threads, batch, pool,
-                                         spinning)
+        runners, skipped = _make_runners(models, openvino, pairs, extra, ort, openvino_hint)
+        triples = _add_e2e_runners(runners, e2e, ort)
+        _unique_names(runners)
         pinned = threads_on(cores)  # after the runtimes made their pools: all on our cores?
         times, memory = interleave(runners, warmup, runs, pool.size, progress)
     finally:
@@ -97,20 +116,25 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
         f"fixed-seed uint8 noise (seed {SEED}, pool of {pool.size})"
     return {
         "models": results, "reference": runners[0].name, "skipped": skipped,
+        "e2e": e2e_summary(results, times, triples),
+        "fastest_runtime": fastest_runtimes(results),
         "settings": {"threads": threads, "warmup": warmup, "runs": runs, "batch": batch,
                      "order": "interleaved round by round: " + " ".join(r.name for r in runners),
                      "inputs": inputs, "ort_spinning": bool(spinning),
+                     "ort_io_binding": bool(io_binding), "openvino_hint": openvino_hint,
                      "gc": "paused while timing, collected between chunks"},
         "memory": memory,
         "environment": {**environment(cores, threads), **pinned},
     }
 
 
-def _make_runners(models, openvino, pairs, extra, threads: int, batch: int, pool: InputPool,
-                  spinning: bool) -> tuple[list[Runner], list[dict]]:
-    """The runners in timing order (window models, OpenVINO, streaming pairs, extras) and
-    the OpenVINO ones skipped because it is not installed."""
-    runners = [window_runner(m, threads, batch, pool, spinning) for m in models]
+def _make_runners(models, openvino, pairs, extra, ort: dict,
+                  openvino_hint: str) -> tuple[list[Runner], list[dict]]:
+    """The runners in timing order (window/step models, OpenVINO, streaming pairs, extras)
+    and the OpenVINO ones skipped because it is not installed."""
+    threads, batch, pool, spinning = (ort[k] for k in ("threads", "batch", "pool", "spinning"))
+    runners = [window_runner(m, threads, batch, pool, spinning, ort["io_binding"])
+               for m in models]
     skipped = []
     for m in openvino:
         try:
@@ -119,11 +143,45 @@ def _make_runners(models, openvino, pairs, extra, threads: int, batch: int, pool
             skipped.append({"name": f"openvino {Path(m).name}", "reason":
                             "openvino is not installed (pip install 'edgetraj[bench]')"})
             continue
-        runners.append(openvino_runner(m, threads, batch, pool))
+        runners.append(openvino_runner(m, threads, batch, pool, openvino_hint))
     runners += [streaming_runner(e, t, threads, batch, pool, spinning) for e, t in pairs]
     runners += [make(threads, batch, pool) for make in extra]
-    _unique_names(runners)
     return runners, skipped
+
+
+def _add_e2e_runners(runners: list[Runner], e2e: list, ort: dict) -> list[tuple[int, int, int]]:
+    """Append, for each e2e model, the model alone (unless already timed as a window or
+    step model), its Predictor push and preprocess_frame on the same frames (one per input
+    size); return (push, model, preprocess) runner indices."""
+    threads, batch, pool, spinning = (ort[k] for k in ("threads", "batch", "pool", "spinning"))
+    if e2e and batch != 1:
+        raise EdgetrajError(f"--e2e: the Predictor pushes one frame at a time; use --batch 1 "
+                            f"(got {batch})")
+    alone = {r.info["path"]: j for j, r in enumerate(runners)
+             if r.kind in ("onnxruntime", "step")}
+    preprocess: dict[tuple, int] = {}
+    triples = []
+    for model in e2e:
+        if isinstance(model, str) and model in alone:
+            model_j = alone[model]
+        else:
+            if isinstance(model, str):
+                runners.append(window_runner(model, threads, batch, pool, spinning,
+                                             ort["io_binding"]))
+            else:
+                runners.append(streaming_runner(*_streaming_pairs([model])[0], threads, batch,
+                                                pool, spinning))
+            model_j = len(runners) - 1
+        push = e2e_runner(model, threads, pool, spinning)
+        runners.append(push)
+        push_j = len(runners) - 1
+        pred = push.handle
+        size = (pred.width, pred.height, pred.source_size)
+        if size not in preprocess:
+            runners.append(preprocess_runner(pred.width, pred.height, pred.source_size, pool))
+            preprocess[size] = len(runners) - 1
+        triples.append((push_j, model_j, preprocess[size]))
+    return triples
 
 
 def _unique_names(runners: list[Runner]) -> None:

@@ -68,6 +68,38 @@ class InputPool:
                                     for k in range(self.size)]
         return self._cache[key]
 
+    def camera_frames(self, height: int, width: int) -> list[np.ndarray]:
+        """BGR uint8 (height, width, 3) frames as the camera delivers them, before any
+        preprocessing: consecutive images of the recording decoded at full size (they must
+        be that size), or fixed-seed noise (the resize costs the same on any pixels)."""
+        key = ("camera", height, width)
+        if key not in self._cache:
+            if self.data is None:
+                rng = np.random.default_rng(SEED + 2)
+                self._cache[key] = [rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+                                    for _ in range(self.size)]
+            else:
+                self._cache[key] = self._decoded_images(height, width)
+        return self._cache[key]
+
+    def _decoded_images(self, height: int, width: int) -> list[np.ndarray]:
+        import cv2
+
+        from edgetraj.data.recording import load_recording
+
+        rec = load_recording(self.data)
+        out = []
+        for i in np.arange(self.size) % len(rec):
+            path = rec.image_path(int(i))
+            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if img is None:
+                raise EdgetrajError(f"{path} (row {i}): cannot decode image")
+            if img.shape[:2] != (height, width):
+                raise EdgetrajError(f"{path} (row {i}): frame is {img.shape[1]}x{img.shape[0]}, "
+                                    f"end-to-end timing needs the camera's {width}x{height}")
+            out.append(img)
+        return out
+
     def floats(self, shape: tuple[int, ...], salt: int) -> list[np.ndarray]:
         """float32 side inputs (odometry, cached features): fixed-seed, small values. Their
         values do not change the cost of an LSTM or a linear layer."""

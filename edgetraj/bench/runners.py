@@ -1,11 +1,11 @@
-"""Runner factories, one per kind of thing timed: an ONNX window model, a step model, a
-streaming encoder + temporal pair (all on ONNX Runtime) and OpenVINO on a window model.
-Each checks the model's inputs, resolves their shapes once (bench/model_info.py) and
-returns a `Runner` whose `step(i)` feeds entry i of the shared `InputPool`."""
+"""Runner factories for ONNX Runtime, one per kind of thing timed: an ONNX window model, a
+step model, a streaming encoder + temporal pair (OpenVINO is in ov_runner.py, the Predictor
+end to end in e2e.py). Each checks the model's inputs, resolves their shapes once
+(bench/model_info.py) and returns a `Runner` whose `step(i)` feeds entry i of the shared
+`InputPool`."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -15,14 +15,12 @@ from edgetraj.bench.model_info import FRAME_DIMS, WINDOW_DIMS, input_shape, meta
 from edgetraj.bench.timing import Runner
 from edgetraj.errors import EdgetrajError
 
-OPENVINO_SETTLE_S = 0.001  # untimed pause after each OpenVINO run (see openvino_runner)
-
 
 def _is_float32(inp) -> bool:
     return inp.type == "tensor(float)"
 
 
-def _image_input(path, sess, rank: int, what: str):
+def image_input(path, sess, rank: int, what: str):
     """The model's one uint8 image input of the given rank, or an error saying what it is."""
     imgs = [i for i in sess.get_inputs() if i.type == "tensor(uint8)"]
     if len(imgs) != 1 or len(imgs[0].shape) != rank:
@@ -45,11 +43,11 @@ def _float_inputs(path, sess, skip: set, batch: int, n: int, pool: InputPool) ->
     return feeds
 
 
-def _window_feeds(path, sess, batch: int, pool: InputPool):
+def window_feeds(path, sess, batch: int, pool: InputPool):
     """Metadata, the resolved (batch, n, H, W, 3) input shape and one feed dict per pool
     entry, for a window model (ORT and OpenVINO runners see the same tensors)."""
     meta = metadata(sess)
-    img = _image_input(path, sess, 5, "a window model with an image-sequence input "
+    img = image_input(path, sess, 5, "a window model with an image-sequence input "
                        "(uint8 (batch, n, H, W, 3))")
     shape = input_shape(path, img, meta, batch, WINDOW_DIMS)
     frames = pool.windows(shape)
@@ -57,20 +55,68 @@ def _window_feeds(path, sess, batch: int, pool: InputPool):
     return meta, shape, pool.feeds({img.name: frames, **side})
 
 
-def window_runner(path, threads: int, batch: int, pool: InputPool, spinning: bool) -> Runner:
+class BoundSession:
+    """ORT's IO binding on preallocated buffers: each input bound once to a numpy buffer
+    that new data is copied into (as a camera driver would write into it), each output to a
+    preallocated array where its shape is known, so a run allocates nothing. `run(feed)`
+    returns the outputs in graph order."""
+
+    def __init__(self, sess, first_feed: dict[str, np.ndarray], batch: int):
+        self.sess, self.binding = sess, sess.io_binding()
+        self.inputs = {k: np.zeros_like(v) for k, v in first_feed.items()}
+        for k, buf in self.inputs.items():
+            self.binding.bind_cpu_input(k, buf)
+        self.outputs: dict[str, np.ndarray | None] = {}
+        for out in sess.get_outputs():
+            shape = [batch if k == 0 and not isinstance(d, int) else d
+                     for k, d in enumerate(out.shape)]
+            if _is_float32(out) and all(isinstance(d, int) and d > 0 for d in shape):
+                arr = np.zeros(shape, np.float32)
+                self.binding.bind_output(out.name, "cpu", 0, np.float32, arr.shape,
+                                         arr.ctypes.data)
+                self.outputs[out.name] = arr
+            else:  # shape unknown before the run: ORT allocates it
+                self.binding.bind_output(out.name, "cpu")
+                self.outputs[out.name] = None
+
+    def run(self, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
+        for k, v in feed.items():
+            np.copyto(self.inputs[k], v)
+        self.sess.run_with_iobinding(self.binding)
+        if all(v is not None for v in self.outputs.values()):
+            return list(self.outputs.values())
+        return self.binding.copy_outputs_to_cpu()
+
+
+def _ort_feed_info(io_binding: bool) -> str:
+    return ("io binding: inputs copied into buffers bound once, outputs preallocated"
+            if io_binding else "InferenceSession.run with a feed dict per call")
+
+
+def window_runner(path, threads: int, batch: int, pool: InputPool, spinning: bool,
+                  io_binding: bool = False) -> Runner:
     """An ONNX window model: uint8 frames (B, n, H, W, 3) [+ float side inputs]; a step
-    model (kind "step" in its metadata) goes to `step_runner`."""
+    model (kind "step" in its metadata) goes to `step_runner`. `io_binding` runs it through
+    `BoundSession` instead of `sess.run` (see ORT_IO_BINDING in harness.py)."""
     from edgetraj.runtime.session import describe_options, make_session
 
     sess = make_session(path, threads=threads, spinning=spinning)
     if metadata(sess).get("edgetraj.kind") == "step":
-        return step_runner(path, sess, threads, batch, pool, spinning)
-    meta, shape, feeds = _window_feeds(path, sess, batch, pool)
-    run = sess.run
-    return Runner(Path(path).name, "onnxruntime", lambda i: run(None, feeds[i]), {
-        "path": str(path), "input_shape": list(shape), "precision": meta.get("edgetraj.precision"),
-        "model_kind": meta.get("edgetraj.kind", "window"),
-        "session": describe_options(threads, spinning)})
+        return step_runner(path, sess, threads, batch, pool, spinning, io_binding)
+    meta, shape, feeds = window_feeds(path, sess, batch, pool)
+    if io_binding:
+        run = BoundSession(sess, feeds[0], batch).run
+        step = lambda i: run(feeds[i])  # noqa: E731
+    else:
+        run_dict = sess.run
+        step = lambda i: run_dict(None, feeds[i])  # noqa: E731
+    return Runner(Path(path).name + (" (io binding)" if io_binding else ""), "onnxruntime",
+                  step, {
+                      "path": str(path), "runtime": "onnxruntime", "input_shape": list(shape),
+                      "precision": meta.get("edgetraj.precision"),
+                      "model_kind": meta.get("edgetraj.kind", "window"),
+                      "feed": _ort_feed_info(io_binding),
+                      "session": describe_options(threads, spinning)})
 
 
 def _step_state_shapes(path, sess) -> dict[str, tuple[int, ...]]:
@@ -91,33 +137,52 @@ def _step_state_shapes(path, sess) -> dict[str, tuple[int, ...]]:
     return shapes
 
 
-def step_runner(path, sess, threads: int, batch: int, pool: InputPool,
-                spinning: bool) -> Runner:
-    """The streaming step model: one new frame + the LSTM state in, trajectory + next state
-    out, the state fed back run to run as the Predictor does: one push, one session run."""
-    from edgetraj.runtime.session import describe_options
-
+def step_feeds(path, sess, batch: int, pool: InputPool):
+    """A step model's metadata, frame shape, fixed input shapes (state_h, state_c, side
+    inputs), one feed dict per pool entry without the state, and the zero start state: the
+    same tensors for every runtime that times it."""
     meta = metadata(sess)
-    img = _image_input(path, sess, 4, "a step model with one image input (uint8 (1, H, W, 3))")
+    img = image_input(path, sess, 4, "a step model with one image input (uint8 (1, H, W, 3))")
     fshape = input_shape(path, img, meta, batch, FRAME_DIMS)
-    frames = pool.frames(fshape)
     shapes = _step_state_shapes(path, sess)
     side = {k: pool.floats(v, i) for i, (k, v) in enumerate(shapes.items())
             if not k.startswith("state_")}
     state = {k: np.zeros(v, np.float32) for k, v in shapes.items() if k.startswith("state_")}
-    feeds = pool.feeds({img.name: frames, **side})
-    run = sess.run
+    return meta, fshape, shapes, pool.feeds({img.name: pool.frames(fshape), **side}), state
 
-    def step(i: int):
-        f = feeds[i]
-        f["state_h"], f["state_c"] = state["state_h"], state["state_c"]
-        y, state["state_h"], state["state_c"] = run(None, f)
-        return y
 
-    return Runner(f"step {Path(path).name}", "step", step, {
-        "path": str(path), "frame_shape": list(fshape), "state_shape": list(shapes["state_h"]),
-        "precision": meta.get("edgetraj.precision"), "model_kind": "step",
-        "session": describe_options(threads, spinning)})
+def step_runner(path, sess, threads: int, batch: int, pool: InputPool,
+                spinning: bool, io_binding: bool = False) -> Runner:
+    """The streaming step model: one new frame + the LSTM state in, trajectory + next state
+    out, the state fed back run to run as the Predictor does: one push, one session run."""
+    from edgetraj.runtime.session import describe_options
+
+    meta, fshape, shapes, feeds, state = step_feeds(path, sess, batch, pool)
+    if io_binding:
+        bound = BoundSession(sess, {**feeds[0], **state}, batch)
+        inputs = bound.inputs
+
+        def step(i: int):
+            y, h, c = bound.run(feeds[i])[:3]  # the state stays in its bound buffers
+            np.copyto(inputs["state_h"], h)
+            np.copyto(inputs["state_c"], c)
+            return y
+    else:
+        run = sess.run
+
+        def step(i: int):
+            f = feeds[i]
+            f["state_h"], f["state_c"] = state["state_h"], state["state_c"]
+            y, state["state_h"], state["state_c"] = run(None, f)
+            return y
+
+    return Runner(f"step {Path(path).name}" + (" (io binding)" if io_binding else ""), "step",
+                  step, {
+                      "path": str(path), "runtime": "onnxruntime", "frame_shape": list(fshape),
+                      "state_shape": list(shapes["state_h"]),
+                      "precision": meta.get("edgetraj.precision"), "model_kind": "step",
+                      "feed": _ort_feed_info(io_binding),
+                      "session": describe_options(threads, spinning)})
 
 
 def _encoder_feature(path, sess, meta: dict) -> tuple[str, int]:
@@ -154,7 +219,7 @@ def streaming_runner(encoder_path, temporal_path, threads: int, batch: int, pool
     encoder = make_session(encoder_path, threads=threads, spinning=spinning)
     temporal = make_session(temporal_path, threads=threads, spinning=spinning)
     encoder_meta, temporal_meta = metadata(encoder), metadata(temporal)
-    img = _image_input(encoder_path, encoder, 4, "a streaming encoder with one image input "
+    img = image_input(encoder_path, encoder, 4, "a streaming encoder with one image input "
                        "(uint8 (batch, H, W, 3))")
     fshape = input_shape(encoder_path, img, encoder_meta, batch, FRAME_DIMS)
     feature, f_encoder = _encoder_feature(encoder_path, encoder, encoder_meta)
@@ -184,43 +249,3 @@ def streaming_runner(encoder_path, temporal_path, threads: int, batch: int, pool
                       "n_past": int(cshape[1]),
                       "precision": encoder_meta.get("edgetraj.precision"),
                       "session": describe_options(threads, spinning)})
-
-
-def openvino_runner(path, threads: int, batch: int, pool: InputPool) -> Runner:
-    """OpenVINO's CPU plugin on the same ONNX file, default precision (bf16 where AMX is).
-
-    The file is checked and its shapes resolved through ORT first, so a bad file gets the
-    same one-line errors as everywhere else and both runtimes see the same tensors."""
-    import openvino as ov
-
-    from edgetraj.runtime.session import make_session
-
-    sess = make_session(path, threads=1, optimization="disable")
-    meta, shape, feeds = _window_feeds(path, sess, batch, pool)
-    del sess
-    try:
-        compiled = ov.Core().compile_model(os.fspath(path), "CPU", {
-            "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1})
-    except Exception as e:  # OpenVINO raises RuntimeError with a multi-line story
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise EdgetrajError(f"{path}: OpenVINO cannot compile it: {first[:300]}") from e
-    req = compiled.create_infer_request()
-
-    def prop(name):
-        try:
-            v = compiled.get_property(name)
-        except Exception:
-            return None
-        return v.to_string() if hasattr(v, "to_string") else str(v)
-
-    # OpenVINO's TBB workers keep spinning for a while after infer() returns: the ORT INT8
-    # window timed right after it ran 1.25x slower (0.91 vs 0.72 ms p50, 3 repeats, load
-    # 1.7) than the same model timed before it; after an untimed 1 ms pause the difference
-    # was gone. So the next runner gets the cores back before it is timed (on a device the
-    # frames are 100 ms apart anyway).
-    return Runner(f"openvino {Path(path).name}", "openvino", lambda i: req.infer(feeds[i]), {
-        "path": str(path), "input_shape": list(shape), "openvino": ov.__version__,
-        "inference_precision": prop("INFERENCE_PRECISION_HINT"),
-        "inference_threads": prop("INFERENCE_NUM_THREADS"),
-        "cpu_pinning": prop("ENABLE_CPU_PINNING"), "settle_after_ms": OPENVINO_SETTLE_S * 1e3,
-        "precision": meta.get("edgetraj.precision")}, settle_s=OPENVINO_SETTLE_S)

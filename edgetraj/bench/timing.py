@@ -19,12 +19,17 @@ class Runner:
     """One thing to time: `step(i)` runs it once on input number i of the shared pool."""
 
     name: str
-    # onnxruntime | step | streaming | openvino (bench/runners.py) | torch (an `extra`
-    # runner from train/torch_bench.py); other extra runners name their own kind
+    # onnxruntime | step | streaming (bench/runners.py) | openvino (bench/ov_runner.py) |
+    # e2e | preprocess (bench/e2e.py) | torch (an `extra` runner from
+    # train/torch_bench.py); other extra runners name their own kind
     kind: str
     step: Callable[[int], object]
     info: dict = field(default_factory=dict)
-    settle_s: float = 0.0  # untimed pause after each step (see runners.openvino_runner)
+    # untimed pause after each step, before the next runner (see ov_runner.OPENVINO_SETTLE_S)
+    settle_s: float = 0.0
+    # the runtime object behind `step` (a session, an infer request, a Predictor), for
+    # tests and callers that inspect how it runs; never used by the timing loop
+    handle: object = None
 
 
 def current_rss_mb() -> float:
@@ -49,6 +54,9 @@ def interleave(runners: Sequence[Runner], warmup: int, runs: int, pool_size: int
     bar = _progress_bar(total, progress)
     samples: list[float] = []
     rss_after_warmup = None
+    # a settle pause protects the *next* runner from this one's spinning workers; a runner
+    # timed alone has no next runner, and benchmark_app (its cross-check) has no pause
+    settle = [r.settle_s if len(runners) > 1 else 0.0 for r in runners]
     clock = time.perf_counter_ns
     gc_was_enabled = gc.isenabled()
     gc.collect()
@@ -66,8 +74,8 @@ def interleave(runners: Sequence[Runner], warmup: int, runs: int, pool_size: int
                     t1 = clock()
                     if row >= 0:
                         times[row, j] = t1 - t0
-                    if runner.settle_s:
-                        time.sleep(runner.settle_s)
+                    if settle[j]:
+                        time.sleep(settle[j])
             gc.collect(1)  # young generations only: a full pass costs ~0.1 s with torch loaded
             if end == warmup:
                 rss_after_warmup = current_rss_mb()
