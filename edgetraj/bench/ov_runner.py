@@ -90,7 +90,7 @@ class OpenVINORequest:
         return self.request.get_tensor(name).data
 
 
-def _compile(core, source, shapes: dict[str, tuple], threads: int, hint: str):
+def compile_static(core, source, shapes: dict[str, tuple], threads: int, hint: str):
     """Read `source` (ONNX or IR), fix every input to its static shape, compile it."""
     try:
         model = core.read_model(os.fspath(source))
@@ -103,8 +103,9 @@ def _compile(core, source, shapes: dict[str, tuple], threads: int, hint: str):
     except EdgetrajError:
         raise
     except Exception as e:  # OpenVINO raises RuntimeError with a multi-line story
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise EdgetrajError(f"{source}: OpenVINO cannot compile it: {first[:300]}") from e
+        # whose first lines name source files ("Exception from src/...") and last the cause
+        lines = [ln for ln in str(e).strip().splitlines() if ln.strip()] or [type(e).__name__]
+        raise EdgetrajError(f"{source}: OpenVINO cannot compile it: {lines[-1][:300]}") from e
 
 
 def _probe_p50_ms(requests: dict[str, OpenVINORequest], feeds: list[dict]) -> dict:
@@ -126,8 +127,8 @@ def _choose_hint(core, source, shapes, threads: int, hint: str, feeds: list[dict
     if hint not in HINTS:
         raise EdgetrajError(f"openvino hint: unknown {hint!r} (one of {', '.join(HINTS)})")
     if hint != "auto":
-        return _compile(core, source, shapes, threads, hint), hint, "as asked"
-    compiled = {h: _compile(core, source, shapes, threads, h) for h in ("latency", "none")}
+        return compile_static(core, source, shapes, threads, hint), hint, "as asked"
+    compiled = {h: compile_static(core, source, shapes, threads, h) for h in ("latency", "none")}
     configs = {h: {k: _prop(c, k) for k in _CONFIG_KEYS} for h, c in compiled.items()}
     if configs["latency"] == configs["none"]:
         return compiled["latency"], "latency", (
