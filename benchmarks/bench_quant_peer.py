@@ -138,7 +138,7 @@ def openvino_predict(source: Path, ds, w, threads: int) -> np.ndarray:
     out = []
     for k in range(len(w)):
         req.run(_window_feed(ds, w, k, odometry))
-        out.append(req.output(compiled.outputs[0].get_any_name()).copy())
+        out.append(next(iter(req.outputs.values())).copy())
     return np.concatenate(out).reshape(len(w), -1, 2)
 
 

@@ -96,14 +96,18 @@ class CountingSession:
 
 
 class RecordingRequest:
-    """Delegates to an OpenVINO infer request and records how infer() was called."""
+    """Delegates to an OpenVINO infer request and records how it was run."""
 
     def __init__(self, request):
         self.request, self.calls = request, []
 
     def infer(self, *args, **kwargs):
-        self.calls.append((args, kwargs))
+        self.calls.append(("infer", args, kwargs))
         return self.request.infer(*args, **kwargs)
+
+    def start_async(self, *args, **kwargs):
+        self.calls.append(("start_async", args, kwargs))
+        return self.request.start_async(*args, **kwargs)
 
     def __getattr__(self, name):
         return getattr(self.request, name)
@@ -204,11 +208,14 @@ def test_openvino_compiles_static_shapes_and_infers_on_shared_tensors(models):
     assert runner.info["input_shapes"]["frames"][0] == 1
     recording = RecordingRequest(req.request)
     req.request = recording
-    runner.step(3)
-    assert recording.calls == [((), {})]  # infer() on the tensors set once: no inputs passed
+    y = runner.step(3)
+    # run on the tensors set once: no inputs passed, so no dict converted per call
+    assert recording.calls == [("start_async", (), {})]
     tensor = req.request.get_tensor("frames").data
     assert np.shares_memory(tensor, req.inputs["frames"])
     np.testing.assert_array_equal(tensor, pool.windows(tuple(tensor.shape))[3])
+    out = req.request.get_tensor("trajectory").data  # the output lands in our buffer too
+    assert np.shares_memory(out, req.outputs["trajectory"]) and y is req.outputs["trajectory"]
     assert runner.info["hint"] in ("latency", "none") and runner.info["hint_choice"]
     assert runner.info["enable_cpu_pinning"] == "True" and runner.info["num_streams"] == "1"
 

@@ -6,9 +6,10 @@ was then 1.35-1.48x faster on the same model. What it does instead:
 - static input shapes: the model is reshaped to the shapes bench feeds before it is
   compiled (a batch axis left dynamic leaves the plugin shape inference and memory checks
   to do on every call);
-- shared input tensors: every input is an `ov.Tensor` on a preallocated numpy buffer, set
-  on the infer request once; a run copies the new data into that buffer (as ORT's IO
-  binding would) and calls `infer()` without inputs, so no per-call dict is converted;
+- shared tensors: every input and output is an `ov.Tensor` on a preallocated numpy buffer,
+  set on the infer request once; a run copies the new data into the input buffers (as
+  ORT's IO binding would) and runs the request without passing inputs, so no per-call dict
+  is converted (see OpenVINORequest for what each way costs);
 - one stream, INFERENCE_NUM_THREADS = threads and ENABLE_CPU_PINNING, on the cores bench
   pinned (as ORT gets them);
 - the LATENCY hint or none, whichever is faster (`hint="auto"`): when both compile to the
@@ -67,27 +68,40 @@ def _prop(compiled, name: str):
 
 
 class OpenVINORequest:
-    """A compiled model's infer request whose inputs are shared tensors on preallocated
-    buffers: `run(feed)` copies the feed into them and infers without passing inputs."""
+    """A compiled model's infer request on shared tensors: every input and output is an
+    `ov.Tensor` on a preallocated numpy buffer, set once. `run(feed)` copies the feed into
+    the input buffers and runs the request without passing inputs; the outputs land in
+    `self.outputs`.
+
+    Why not `request.infer(...)` and `get_tensor(...).data`: on the INT8 step model (0.95 ms
+    inside OpenVINO) infer() with the output dict it builds cost 46 us of Python around the
+    run, reading three outputs through get_tensor 30 us more; start_async() + wait() on
+    bound buffers costs 31 us (1000 rounds each, interleaved). benchmark_app reports the
+    request's own latency, which has none of it."""
 
     def __init__(self, compiled, first_feed: dict[str, np.ndarray]):
         import openvino as ov
 
         self.compiled, self.request = compiled, compiled.create_infer_request()
         self.inputs: dict[str, np.ndarray] = {}
+        self.outputs: dict[str, np.ndarray] = {}
         for name, value in first_feed.items():
-            buf = np.zeros(value.shape, value.dtype)  # C-contiguous, owned here
-            self.request.set_tensor(name, ov.Tensor(buf, shared_memory=True))
-            self.inputs[name] = buf
+            self.inputs[name] = self._bind(ov, name, value.shape, value.dtype)
+        for out in compiled.outputs:
+            dtype = out.get_element_type().to_dtype()
+            self.outputs[out.get_any_name()] = self._bind(ov, out.get_any_name(),
+                                                          tuple(out.get_shape()), dtype)
+
+    def _bind(self, ov, name: str, shape, dtype) -> np.ndarray:
+        buf = np.zeros(shape, dtype)  # C-contiguous, owned here, shared with the request
+        self.request.set_tensor(name, ov.Tensor(buf, shared_memory=True))
+        return buf
 
     def run(self, feed: dict[str, np.ndarray]) -> None:
         for name, value in feed.items():
             np.copyto(self.inputs[name], value)
-        self.request.infer()
-
-    def output(self, name: str) -> np.ndarray:
-        """The request's output tensor (a view: valid until the next run)."""
-        return self.request.get_tensor(name).data
+        self.request.start_async()
+        self.request.wait()
 
 
 def compile_static(core, source, shapes: dict[str, tuple], threads: int, hint: str):
@@ -142,21 +156,22 @@ def _choose_hint(core, source, shapes, threads: int, hint: str, feeds: list[dict
 
 
 def _stepper(kind: str, req: OpenVINORequest, feeds: list[dict]):
-    """`step(i)`: one run on pool entry i; a step model's next state copied back into its
-    state inputs (as the ORT step runner feeds its outputs back)."""
+    """`step(i)`: one run on pool entry i, returning the first output; a step model's next
+    state copied back into its state inputs (as the ORT step runner feeds its outputs back)."""
+    first = next(iter(req.outputs.values()))
     if kind != "step":
         def step(i: int):
             req.run(feeds[i])
-            return req.output(req.compiled.outputs[0].get_any_name())
+            return first
         return step
     h_in, c_in = req.inputs["state_h"], req.inputs["state_c"]
-    first = req.compiled.outputs[0].get_any_name()
+    h_out, c_out = req.outputs["state_h_out"], req.outputs["state_c_out"]
 
     def step_with_state(i: int):
         req.run(feeds[i])
-        np.copyto(h_in, req.output("state_h_out"))
-        np.copyto(c_in, req.output("state_c_out"))
-        return req.output(first)
+        np.copyto(h_in, h_out)
+        np.copyto(c_in, c_out)
+        return first
     return step_with_state
 
 
@@ -194,8 +209,8 @@ def openvino_runner(path, threads: int, batch: int, pool: InputPool, hint: str =
                                        compiled.inputs for k in [i.get_any_name()]},
                       "precision": meta.get("edgetraj.precision"), "openvino": ov.__version__,
                       "hint": used, "hint_choice": why, "config": compile_config(threads, used),
-                      "feed": "shared input tensors set once; data copied in, infer() "
-                              "without inputs",
+                      "feed": "shared input and output tensors set once; data copied in, "
+                              "start_async() + wait() without inputs",
                       **{k.lower(): _prop(compiled, k) for k in _CONFIG_KEYS},
                       "settle_after_ms": OPENVINO_SETTLE_S * 1e3},
                   settle_s=OPENVINO_SETTLE_S, handle=req)
