@@ -26,8 +26,10 @@ import _fixtures  # noqa: E402
 
 
 def split_lines(result: dict) -> list[str]:
+    from edgetraj.bench.format import cpu_flags
+
     env = result["environment"]
-    flags = " ".join(k for k, v in env["cpu"]["flags"].items() if v) or "none"
+    flags = cpu_flags(env)
     lines = [f"host: {env['cpu']['model']} (flags: {flags}), {env['threads']} pinned threads "
              f"of {env['machine_cores']} cores; load average (1 min) at the end "
              f"{env['load_average_1m']} (a shared machine: compare the ratios, measured in "

@@ -107,15 +107,18 @@ def io_binding_pass(e: Path, rec: Path, args) -> list[dict]:
     return out
 
 
+def _per_repeat(reps: list[dict], key: str, fmt: str) -> str:
+    return " / ".join(format(x[key], fmt) for x in reps)
+
+
 def io_binding_lines(passes: list[dict]) -> list[str]:
     lines = ["| model | sess.run p50 ms per repeat | IO binding p50 ms per repeat | IO binding / "
              "run, per-round median per repeat | median |", "|---|---|---|---|---:|"]
     for p in passes:
-        def col(key: str, fmt: str, reps=p["repeats"]) -> str:
-            return " / ".join(format(x[key], fmt) for x in reps)
-
-        lines.append(f"| {p['model']} | {col('run_p50_ms', '.3f')} | "
-                     f"{col('io_binding_p50_ms', '.3f')} | {col('round_ratio', '.3f')} | "
+        reps = p["repeats"]
+        lines.append(f"| {p['model']} | {_per_repeat(reps, 'run_p50_ms', '.3f')} | "
+                     f"{_per_repeat(reps, 'io_binding_p50_ms', '.3f')} | "
+                     f"{_per_repeat(reps, 'round_ratio', '.3f')} | "
                      f"{p['median_round_ratio']:.3f} |")
     return lines
 
@@ -208,13 +211,10 @@ def cross_check_lines(checks: list[dict]) -> list[str]:
     lines = ["| model | bench OpenVINO p50 ms per repeat | benchmark_app median ms per repeat "
              "| ratio per repeat | median ratio | within 10 % |", "|---|---|---|---|---:|---|"]
     for c in checks:
-        def col(key: str, fmt: str, reps=c["repeats"]) -> str:
-            return " / ".join(format(x[key], fmt) for x in reps)
-
-        agree = "yes" if c["agrees_within_10_percent"] else "**no**"
-        lines.append(f"| {c['model']} | {col('bench_p50_ms', '.3f')} | "
-                     f"{col('app_median_ms', '.2f')} | {col('ratio', '.2f')} | "
-                     f"{c['median_ratio']:.3f} | {agree} |")
+        reps, agree = c["repeats"], "yes" if c["agrees_within_10_percent"] else "**no**"
+        lines.append(f"| {c['model']} | {_per_repeat(reps, 'bench_p50_ms', '.3f')} | "
+                     f"{_per_repeat(reps, 'app_median_ms', '.2f')} | "
+                     f"{_per_repeat(reps, 'ratio', '.2f')} | {c['median_ratio']:.3f} | {agree} |")
     return lines
 
 
@@ -244,8 +244,10 @@ def main(argv: list[str] | None = None) -> int:
         results = comparison(e, rec, args)
         io_passes = io_binding_pass(e, rec, args)
         checks = cross_check(e, args)
+    from edgetraj.bench.format import cpu_flags
+
     env = results[0]["environment"]
-    flags = " ".join(k for k, v in env["cpu"]["flags"].items() if v) or "none"
+    flags = cpu_flags(env)
     lines = ["# The peers at their best: ORT and OpenVINO, checked against benchmark_app", "",
              f"Made by `python benchmarks/bench_peers.py {' '.join(argv or sys.argv[1:])}`. "
              f"Host: {env['cpu']['model']} (flags: {flags}), {env['machine_cores']} cores, "

@@ -190,16 +190,14 @@ def latency(fp32: Path, candidates: dict[str, dict], rec: Path, args) -> list[di
     return results
 
 
-def _flags(env: dict) -> str:
-    return " ".join(k for k, v in env["cpu"]["flags"].items() if v) or "none"
-
-
 def markdown(report: dict) -> str:
+    from edgetraj.bench.format import cpu_flags
+
     reps = report["latency"]
     env = reps[0]["environment"]
     lines = [
         "# The quantization peer: our INT8 recipe vs NNCF", "",
-        f"Made by `{report['command']}`. Host: {env['cpu']['model']} (flags: {_flags(env)}), "
+        f"Made by `{report['command']}`. Host: {env['cpu']['model']} (flags: {cpu_flags(env)}), "
         f"{env['machine_cores']} cores, {report['threads']} threads pinned; load average (1 min) "
         f"{', '.join(str(r['environment']['load_average_1m']) for r in reps)} at the end of "
         "each repeat: a shared, loaded machine, so absolute times are noisy; compare the ratios "

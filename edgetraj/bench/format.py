@@ -20,15 +20,22 @@ def _cells(m: dict) -> list[str]:
     return out
 
 
+def cpu_flags(env: dict) -> str:
+    """The CPU flags of a result's environment that are present ("avx2 avx512_vnni")."""
+    return " ".join(k for k, v in env["cpu"]["flags"].items() if v) or "none"
+
+
 def _summary_lines(result: dict) -> list[str]:
     env, s, mem = result["environment"], result["settings"], result["memory"]
-    flags = " ".join(k for k, v in env["cpu"]["flags"].items() if v) or "none"
+    flags = cpu_flags(env)
     lines = [
         f"cpu: {env['cpu']['model']} (flags: {flags}); cores used {env['cores_used']} of "
         f"{env['machine_cores']}",
         f"onnxruntime {env['onnxruntime']}, torch {env['torch'] or '-'}, openvino "
         f"{env['openvino'] or '-'}; threads {s['threads']} (ORT intra-op {s['threads']}, "
-        f"inter-op 1, sequential, opt level ALL, spinning {'on' if s['ort_spinning'] else 'off'})",
+        f"inter-op 1, sequential, opt level ALL, spinning {'on' if s['ort_spinning'] else 'off'}"
+        f", {'IO binding' if s.get('ort_io_binding') else 'sess.run'}; OpenVINO one stream, "
+        f"pinned, hint {s.get('openvino_hint', '-')})",
         f"batch {s['batch']}, warm-up {s['warmup']}, runs {s['runs']}; inputs: {s['inputs']}; "
         f"load average at the end {env.get('load_average_1m', '-')}",
         f"peak RSS {mem['peak_rss_mb']} MB; RSS after warm-up {mem['rss_after_warmup_mb']} MB, "

@@ -20,7 +20,9 @@ OpenVINO only when asked for.
 This module is the entry point (`run_bench`, and the formatters the CLI prints with); the
 parts live beside it: stats.py (percentiles, per-round ratios), timing.py (Runner and the
 interleaved loop), inputs.py (the shared input pool), model_info.py (metadata and input
-shapes), runners.py (one factory per kind of model), pinning.py, environment.py, format.py.
+shapes), runners.py (one ORT factory per kind of model), ov_runner.py (OpenVINO), e2e.py
+(Predictor.push and preprocess_frame), summary.py (e2e ratios, fastest runtime per model),
+pinning.py, environment.py, format.py.
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
               runs: int = 500, batch: int = 1, streaming=None, extra=(), data=None,
               progress: bool = False, openvino: Sequence[str | os.PathLike] = (),
               spinning: bool | None = None, e2e: Sequence = (),
-              openvino_hint: str = "auto", io_binding: bool = ORT_IO_BINDING) -> dict:
+              openvino_hint: str = "auto", io_binding: bool | None = None) -> dict:
     """Benchmark window and step models (and optionally streaming pairs, OpenVINO on ONNX
     files, the Predictor end to end, and `extra` runner factories, each
     `f(threads, batch, pool) -> Runner`: the torch eager model is one,
@@ -80,7 +82,7 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
     `Predictor.push` on camera-size frames, each beside the model alone and
     `preprocess_frame` alone (bench/e2e.py). `openvino_hint` is "auto" (the faster of
     LATENCY and none), "latency" or "none" (bench/ov_runner.py); `io_binding` runs the ORT
-    window and step models through IO binding instead of `sess.run`.
+    window and step models through IO binding instead of `sess.run` (None: ORT_IO_BINDING).
     Returns a JSON-ready dict (see docs/bench.md for the keys).
     """
     for name, v, lo in (("--warmup", warmup, 0), ("--runs", runs, 1), ("--batch", batch, 1)):
@@ -95,6 +97,8 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
     cores = pin_cores(threads)
     if spinning is None:
         spinning = False
+    if io_binding is None:
+        io_binding = ORT_IO_BINDING
     before = pin_process(cores)
     pool = InputPool(batch, data)
     ort = {"threads": threads, "batch": batch, "pool": pool, "spinning": spinning,
