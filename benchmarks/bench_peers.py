@@ -12,7 +12,8 @@ as it can be, and bench's OpenVINO figure checked against OpenVINO's own benchma
    compiled as it is, a dict per call, no pinning) for the record; `--repeats` times, and
    names the fastest runtime per model;
 3. times each model alone beside its IO-binding twin (`--io-runs` rounds, `--repeats`
-   times): the per-round ratio decides whether bench feeds ORT through IO binding;
+   times): the per-round ratio decides, per kind of model, whether bench feeds ORT through
+   IO binding (edgetraj.bench.runners.ORT_IO_BINDING);
 4. cross-checks each model's OpenVINO p50 with benchmark_app (`-hint none -nstreams 1
    -nthreads N`, batch reshaped to 1, same pinned cores), alternating the two tools
    `--app-repeats` times: the median of bench p50 / benchmark_app median must be within
@@ -76,7 +77,7 @@ def comparison(e: Path, rec: Path, args) -> list[dict]:
     for k in range(args.repeats):
         print(f"bench_peers: comparison {k + 1}/{args.repeats}", file=sys.stderr, flush=True)
         r = run_bench(paths, threads=args.threads, warmup=args.warmup, runs=args.runs,
-                      data=rec, openvino=paths,
+                      data=rec, openvino=paths, io_binding=False,
                       extra=[io_binding_runner(p) for p in paths]
                       + [old_openvino_runner(p) for p in paths[:2]])
         print(format_table(r), flush=True)
@@ -97,7 +98,8 @@ def io_binding_pass(e: Path, rec: Path, args) -> list[dict]:
             print(f"bench_peers: {name} io binding vs run {k + 1}/{args.repeats}",
                   file=sys.stderr, flush=True)
             r = run_bench([e / name], threads=args.threads, warmup=args.warmup,
-                          runs=args.io_runs, data=rec, extra=[io_binding_runner(e / name)])
+                          runs=args.io_runs, data=rec, io_binding=False,
+                          extra=[io_binding_runner(e / name)])
             plain, bound = r["models"]
             reps.append({"run_p50_ms": plain["p50_ms"], "io_binding_p50_ms": bound["p50_ms"],
                          "round_ratio": bound["ratio_per_round_median"],

@@ -150,7 +150,9 @@ def test_step_model_is_timed_as_one_push_with_its_state_fed_back(models):
     one, not zeros)."""
     r = run_bench([models["model.int8"], models["step.int8"]], **FAST)
     s = r["models"][1]
-    assert s["kind"] == "step" and s["name"] == "step step.int8.onnx"
+    # fed through IO binding by default (runners.ORT_IO_BINDING), and named so
+    assert s["kind"] == "step" and s["name"] == "step step.int8.onnx (io binding)"
+    assert "io binding" in s["feed"]
     assert s["frame_shape"] == [1, 48, 64, 3] and s["state_shape"] == [2, 2, 32]
     assert s["runs"] == FAST["runs"] and s["precision"] == "int8"
     with pytest.raises(EdgetrajError, match="batch fixed at 1"):
@@ -162,7 +164,7 @@ def test_step_model_is_timed_as_one_push_with_its_state_fed_back(models):
     pool = InputPool(1)
     runner = step_runner(models["step.fp32"], make_session(models["step.fp32"], 1), 1, 1, pool,
                          False)
-    first = [runner.step(0) for _ in range(4)]
+    first = [np.array(runner.step(0)) for _ in range(4)]  # a bound output buffer: copy it
     assert not np.allclose(first[0], first[3])  # same frame, different states
     np.testing.assert_allclose(first[2], first[3], atol=1e-6)  # n_past = 3: the state is full
 

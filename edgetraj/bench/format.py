@@ -25,6 +25,14 @@ def cpu_flags(env: dict) -> str:
     return " ".join(k for k, v in env["cpu"]["flags"].items() if v) or "none"
 
 
+def _feed(io_binding) -> str:
+    """The ORT feed setting: True, False, or {kind: bool} (the per-kind default)."""
+    if isinstance(io_binding, dict):
+        on = [k for k, v in io_binding.items() if v]
+        return f"IO binding for {' and '.join(on)} models, else sess.run" if on else "sess.run"
+    return "IO binding" if io_binding else "sess.run"
+
+
 def _summary_lines(result: dict) -> list[str]:
     env, s, mem = result["environment"], result["settings"], result["memory"]
     flags = cpu_flags(env)
@@ -34,7 +42,7 @@ def _summary_lines(result: dict) -> list[str]:
         f"onnxruntime {env['onnxruntime']}, torch {env['torch'] or '-'}, openvino "
         f"{env['openvino'] or '-'}; threads {s['threads']} (ORT intra-op {s['threads']}, "
         f"inter-op 1, sequential, opt level ALL, spinning {'on' if s['ort_spinning'] else 'off'}"
-        f", {'IO binding' if s.get('ort_io_binding') else 'sess.run'}; OpenVINO one stream, "
+        f", {_feed(s.get('ort_io_binding'))}; OpenVINO one stream, "
         f"pinned, hint {s.get('openvino_hint', '-')})",
         f"batch {s['batch']}, warm-up {s['warmup']}, runs {s['runs']}; inputs: {s['inputs']}; "
         f"load average at the end {env.get('load_average_1m', '-')}",

@@ -37,7 +37,7 @@ from edgetraj.bench.format import format_markdown, format_table
 from edgetraj.bench.inputs import SEED, InputPool
 from edgetraj.bench.ov_runner import openvino_runner
 from edgetraj.bench.pinning import pin_cores, pin_process, restore_affinity, threads_on
-from edgetraj.bench.runners import streaming_runner, window_runner
+from edgetraj.bench.runners import ORT_IO_BINDING, streaming_runner, window_runner
 from edgetraj.bench.stats import latency_stats, per_round_ratio_median
 from edgetraj.bench.summary import e2e_summary, fastest_runtimes
 from edgetraj.bench.timing import Runner, interleave
@@ -45,10 +45,6 @@ from edgetraj.errors import EdgetrajError
 
 # run_bench's callers format its result and write `extra` factories (pool -> Runner)
 __all__ = ["InputPool", "Runner", "format_markdown", "format_table", "run_bench"]
-
-# ORT window and step models through IO binding (BoundSession) or `sess.run` by default:
-# see docs/bench.md, "ORT at its best" (measured side by side: no faster beyond noise).
-ORT_IO_BINDING = False
 
 
 def _streaming_pairs(streaming) -> list[tuple]:
@@ -82,7 +78,8 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
     `Predictor.push` on camera-size frames, each beside the model alone and
     `preprocess_frame` alone (bench/e2e.py). `openvino_hint` is "auto" (the faster of
     LATENCY and none), "latency" or "none" (bench/ov_runner.py); `io_binding` runs the ORT
-    window and step models through IO binding instead of `sess.run` (None: ORT_IO_BINDING).
+    window and step models through IO binding (True) or `sess.run` (False); None: the
+    faster for each kind, runners.ORT_IO_BINDING (IO binding for step models only).
     Returns a JSON-ready dict (see docs/bench.md for the keys).
     """
     for name, v, lo in (("--warmup", warmup, 0), ("--runs", runs, 1), ("--batch", batch, 1)):
@@ -97,8 +94,6 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
     cores = pin_cores(threads)
     if spinning is None:
         spinning = False
-    if io_binding is None:
-        io_binding = ORT_IO_BINDING
     before = pin_process(cores)
     pool = InputPool(batch, data)
     ort = {"threads": threads, "batch": batch, "pool": pool, "spinning": spinning,
@@ -125,7 +120,8 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
         "settings": {"threads": threads, "warmup": warmup, "runs": runs, "batch": batch,
                      "order": "interleaved round by round: " + " ".join(r.name for r in runners),
                      "inputs": inputs, "ort_spinning": bool(spinning),
-                     "ort_io_binding": bool(io_binding), "openvino_hint": openvino_hint,
+                     "ort_io_binding": ORT_IO_BINDING if io_binding is None else io_binding,
+                     "openvino_hint": openvino_hint,
                      "gc": "paused while timing, collected between chunks"},
         "memory": memory,
         "environment": {**environment(cores, threads), **pinned},

@@ -15,6 +15,14 @@ from edgetraj.bench.model_info import FRAME_DIMS, WINDOW_DIMS, input_shape, meta
 from edgetraj.bench.timing import Runner
 from edgetraj.errors import EdgetrajError
 
+# ORT through IO binding (BoundSession) or sess.run, by model kind, when not asked: measured
+# side by side, each model alone with its twin, 5 repeats of 600-1000 rounds at load ~2-3
+# (docs/bench.md, "ORT at its best"): IO binding made the step models 2 % faster (per-round
+# ratio 0.98, every repeat below 1: no output allocation, no dict of three inputs) and the
+# window models 0.3-2.6 % slower (the 180 KB window is copied into the bound buffer, where
+# sess.run reads the caller's array in place).
+ORT_IO_BINDING = {"window": False, "step": True}
+
 
 def _is_float32(inp) -> bool:
     return inp.type == "tensor(float)"
@@ -94,15 +102,17 @@ def _ort_feed_info(io_binding: bool) -> str:
 
 
 def window_runner(path, threads: int, batch: int, pool: InputPool, spinning: bool,
-                  io_binding: bool = False) -> Runner:
+                  io_binding: bool | None = None) -> Runner:
     """An ONNX window model: uint8 frames (B, n, H, W, 3) [+ float side inputs]; a step
     model (kind "step" in its metadata) goes to `step_runner`. `io_binding` runs it through
-    `BoundSession` instead of `sess.run` (see ORT_IO_BINDING in harness.py)."""
+    `BoundSession` instead of `sess.run` (None: ORT_IO_BINDING for its kind)."""
     from edgetraj.runtime.session import describe_options, make_session
 
     sess = make_session(path, threads=threads, spinning=spinning)
     if metadata(sess).get("edgetraj.kind") == "step":
         return step_runner(path, sess, threads, batch, pool, spinning, io_binding)
+    if io_binding is None:
+        io_binding = ORT_IO_BINDING["window"]
     meta, shape, feeds = window_feeds(path, sess, batch, pool)
     if io_binding:
         run = BoundSession(sess, feeds[0], batch).run
@@ -152,11 +162,13 @@ def step_feeds(path, sess, batch: int, pool: InputPool):
 
 
 def step_runner(path, sess, threads: int, batch: int, pool: InputPool,
-                spinning: bool, io_binding: bool = False) -> Runner:
+                spinning: bool, io_binding: bool | None = None) -> Runner:
     """The streaming step model: one new frame + the LSTM state in, trajectory + next state
     out, the state fed back run to run as the Predictor does: one push, one session run."""
     from edgetraj.runtime.session import describe_options
 
+    if io_binding is None:
+        io_binding = ORT_IO_BINDING["step"]
     meta, fshape, shapes, feeds, state = step_feeds(path, sess, batch, pool)
     if io_binding:
         bound = BoundSession(sess, {**feeds[0], **state}, batch)

@@ -16,7 +16,9 @@ import numpy as np
 
 @dataclass
 class Runner:
-    """One thing to time: `step(i)` runs it once on input number i of the shared pool."""
+    """One thing to time: `step(i)` runs it once on input number i of the shared pool and
+    returns its (first) output; through IO binding or OpenVINO that is a buffer the next
+    step overwrites (copy it to keep it)."""
 
     name: str
     # onnxruntime | step | streaming (bench/runners.py) | openvino (bench/ov_runner.py) |
