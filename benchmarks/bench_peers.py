@@ -125,9 +125,10 @@ def io_binding_lines(passes: list[dict]) -> list[str]:
     return lines
 
 
-def benchmark_app_median_ms(model: Path, shapes: dict, threads: int, runs: int,
-                            cores: list[int]) -> tuple[float, str]:
-    """benchmark_app's median latency (ms) on `model`, pinned to `cores`, and the command."""
+def benchmark_app_ms(model: Path, shapes: dict, threads: int, runs: int,
+                     cores: list[int]) -> tuple[dict, str]:
+    """benchmark_app's median and min latency (ms) on `model`, pinned to `cores`, and the
+    command."""
     shape = ",".join(f"{k}[{','.join(map(str, v))}]" for k, v in shapes.items())
     # the wheel's benchmark_app entry point, run by this interpreter (its module has no
     # __main__ guard, so `python -m` would import it and exit without measuring)
@@ -137,12 +138,14 @@ def benchmark_app_median_ms(model: Path, shapes: dict, threads: int, runs: int,
            "-api", "sync", "-shape", shape]
     res = subprocess.run(cmd, capture_output=True, text=True, check=False,
                          preexec_fn=lambda: os.sched_setaffinity(0, cores))
-    found = re.search(r"Median:\s+([\d.]+)\s*(ms|us)", res.stdout)  # us below 1 ms
-    if res.returncode != 0 or not found:
+    found = {k: re.search(rf"{k}:\s+([\d.]+)\s*(ms|us)", res.stdout)  # us below 1 ms
+             for k in ("Median", "Min")}
+    if res.returncode != 0 or not all(found.values()):
         tail = (res.stderr or res.stdout).strip().splitlines()[-1:]
         raise RuntimeError(f"benchmark_app failed on {model}: {tail}")
-    scale = 1e-3 if found.group(2) == "us" else 1.0
-    return float(found.group(1)) * scale, "benchmark_app " + " ".join(cmd[3:])
+    ms = {k.lower(): float(m.group(1)) * (1e-3 if m.group(2) == "us" else 1.0)
+          for k, m in found.items()}
+    return ms, "benchmark_app " + " ".join(cmd[3:])
 
 
 def _bench_alone(model: Path, args) -> dict:
@@ -151,7 +154,8 @@ def _bench_alone(model: Path, args) -> dict:
 
     r = run_bench([], threads=args.threads, warmup=args.warmup, runs=args.runs,
                   openvino=[model])
-    return {**r["models"][0], "load_1m": r["environment"]["load_average_1m"]}
+    return {**r["models"][0], "load_1m": r["environment"]["load_average_1m"],
+            "environment": r["environment"]}
 
 
 def cross_check(e: Path, args) -> list[dict]:
@@ -167,19 +171,21 @@ def cross_check(e: Path, args) -> list[dict]:
             print(f"bench_peers: {name} vs benchmark_app {k + 1}/{args.app_repeats}",
                   file=sys.stderr, flush=True)
             if k % 2 == 1:
-                app, cmd = benchmark_app_median_ms(e / name, shapes, args.threads, args.runs,
-                                                   cores)
+                app, cmd = benchmark_app_ms(e / name, shapes, args.threads, args.runs, cores)
                 m = _bench_alone(e / name, args)
             else:
                 m = _bench_alone(e / name, args)
                 shapes = m["input_shapes"]
-                app, cmd = benchmark_app_median_ms(e / name, shapes, args.threads, args.runs,
-                                                   cores)
-            reps.append({"bench_p50_ms": m["p50_ms"], "app_median_ms": app,
-                         "ratio": m["p50_ms"] / app, "load_1m": m["load_1m"], "command": cmd,
+                app, cmd = benchmark_app_ms(e / name, shapes, args.threads, args.runs, cores)
+            reps.append({"bench_p50_ms": m["p50_ms"], "app_median_ms": app["median"],
+                         "ratio": m["p50_ms"] / app["median"], "bench_min_ms": m["min_ms"],
+                         "app_min_ms": app["min"], "min_ratio": m["min_ms"] / app["min"],
+                         "load_1m": m["load_1m"], "command": cmd,
                          "first": "benchmark_app" if k % 2 == 1 else "bench"})
         ratio = float(np.median([x["ratio"] for x in reps]))
         out.append({"model": name, "repeats": reps, "median_ratio": ratio,
+                    "environment": m["environment"],
+                    "median_min_ratio": float(np.median([x["min_ratio"] for x in reps])),
                     "agrees_within_10_percent": abs(ratio - 1) <= AGREEMENT})
     return out
 
@@ -211,13 +217,37 @@ def comparison_lines(results: list[dict]) -> list[str]:
 
 def cross_check_lines(checks: list[dict]) -> list[str]:
     lines = ["| model | bench OpenVINO p50 ms per repeat | benchmark_app median ms per repeat "
-             "| ratio per repeat | median ratio | within 10 % |", "|---|---|---|---|---:|---|"]
+             "| ratio per repeat | median ratio | within 10 % | min / min, median over repeats "
+             "|", "|---|---|---|---|---:|---|---:|"]
     for c in checks:
         reps, agree = c["repeats"], "yes" if c["agrees_within_10_percent"] else "**no**"
         lines.append(f"| {c['model']} | {_per_repeat(reps, 'bench_p50_ms', '.3f')} | "
-                     f"{_per_repeat(reps, 'app_median_ms', '.2f')} | "
-                     f"{_per_repeat(reps, 'ratio', '.2f')} | {c['median_ratio']:.3f} | {agree} |")
+                     f"{_per_repeat(reps, 'app_median_ms', '.3f')} | "
+                     f"{_per_repeat(reps, 'ratio', '.2f')} | {c['median_ratio']:.3f} | {agree} | "
+                     f"{c['median_min_ratio']:.3f} |")
     return lines
+
+
+def report(results: list[dict], io_passes: list[dict], checks: list[dict], argv) -> str:
+    from edgetraj.bench.format import cpu_flags
+
+    env = (results or checks)[0]["environment"]
+    loads = [r["environment"]["load_average_1m"] for r in results] or \
+        [x["load_1m"] for c in checks for x in c["repeats"]]
+    lines = ["# The peers at their best: ORT and OpenVINO, checked against benchmark_app", "",
+             f"Made by `python benchmarks/bench_peers.py {' '.join(argv)}`. Host: "
+             f"{env['cpu']['model']} (flags: {cpu_flags(env)}), {env['machine_cores']} cores, "
+             f"{env['threads']} threads pinned; openvino {env['openvino']}, onnxruntime "
+             f"{env['onnxruntime']}. Load average (1 min) at the end of each bench run: "
+             f"{min(loads)}-{max(loads)}: a shared, loaded machine, so absolute times are "
+             "noisy; compare within a repeat."]
+    if results:
+        lines += ["", "## Side by side (p50 per repeat, interleaved round by round)", ""]
+        lines += comparison_lines(results)
+        lines += ["", "## ORT: IO binding vs sess.run, each model alone with its twin", ""]
+        lines += io_binding_lines(io_passes)
+    lines += ["", "## bench's OpenVINO runner vs benchmark_app (alternating)", ""]
+    return "\n".join(lines + cross_check_lines(checks) + [""])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -225,7 +255,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=300)
     ap.add_argument("--warmup", type=int, default=30)
     ap.add_argument("--repeats", type=int, default=2, help="of the side-by-side comparison")
-    ap.add_argument("--app-repeats", type=int, default=5, help="of the benchmark_app check")
+    ap.add_argument("--app-repeats", type=int, default=7, help="of the benchmark_app check")
+    ap.add_argument("--check-only", action="store_true", help="only the benchmark_app check")
     ap.add_argument("--io-runs", type=int, default=1000, help="rounds of each IO-binding pass")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--export", type=Path, help="an export folder (default: export afresh)")
@@ -243,27 +274,10 @@ def main(argv: list[str] | None = None) -> int:
             run, _ = _fixtures.fresh_run(work, rec)
             _fixtures.fresh_export(run, work / "export")
             e = work / "export"
-        results = comparison(e, rec, args)
-        io_passes = io_binding_pass(e, rec, args)
+        results = [] if args.check_only else comparison(e, rec, args)
+        io_passes = [] if args.check_only else io_binding_pass(e, rec, args)
         checks = cross_check(e, args)
-    from edgetraj.bench.format import cpu_flags
-
-    env = results[0]["environment"]
-    flags = cpu_flags(env)
-    lines = ["# The peers at their best: ORT and OpenVINO, checked against benchmark_app", "",
-             f"Made by `python benchmarks/bench_peers.py {' '.join(argv or sys.argv[1:])}`. "
-             f"Host: {env['cpu']['model']} (flags: {flags}), {env['machine_cores']} cores, "
-             f"{env['threads']} threads pinned; openvino {env['openvino']}, onnxruntime "
-             f"{env['onnxruntime']}. Load average (1 min) at the end of each comparison: "
-             f"{', '.join(str(r['environment']['load_average_1m']) for r in results)}: a "
-             "shared, loaded machine, so absolute times are noisy; compare within a repeat.",
-             "", "## Side by side (p50 per repeat, interleaved round by round)", ""]
-    lines += comparison_lines(results)
-    lines += ["", "## ORT: IO binding vs sess.run, each model alone with its twin", ""]
-    lines += io_binding_lines(io_passes)
-    lines += ["", "## bench's OpenVINO runner vs benchmark_app (alternating)", ""]
-    lines += cross_check_lines(checks) + [""]
-    text = "\n".join(lines)
+    text = report(results, io_passes, checks, argv or sys.argv[1:])
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "peers.json", {"comparison": results, "io_binding": io_passes,

@@ -6,8 +6,10 @@
    recording the training throughput;
 2. exports FP32 + INT8 window and streaming models (`edgetraj.export.pipeline.export_run`);
 3. runs, interleaved round by round on 2 pinned cores with real frames of the recording:
-   ORT FP32, ORT INT8, OpenVINO on the same FP32 ONNX (extra `bench`; skipped with a note
-   where it is not installed), streaming FP32 and INT8 (one new frame), torch eager FP32;
+   ORT FP32, ORT INT8, OpenVINO on the FP32 and INT8 window and the INT8 step model (extra
+   `bench`; skipped with a note where it is not installed), streaming FP32 and INT8 (one
+   new frame), `Predictor.push` on 800x600 frames beside the step model and
+   `preprocess_frame` alone, torch eager FP32; the fastest runtime per model;
 4. optionally soaks the INT8 model (--soak N runs) for RSS growth after warm-up, and times the
    simulator (--sim-frames, needs SUMO);
 5. writes benchmarks/results/latency.md and latency.json with the command and the machine.
@@ -346,9 +348,11 @@ def main(argv: list[str] | None = None) -> int:
         r = run_bench([e / "model.fp32.onnx", e / "model.int8.onnx", e / "step.fp32.onnx",
                        e / "step.int8.onnx"], threads=args.threads,
                       warmup=args.warmup, runs=args.runs, data=rec,
-                      openvino=[e / "model.fp32.onnx"],
+                      openvino=[e / "model.fp32.onnx", e / "model.int8.onnx",
+                                e / "step.int8.onnx"],
                       streaming=[(e / "encoder.fp32.onnx", e / "temporal.fp32.onnx"),
                                  (e / "encoder.int8.onnx", e / "temporal.int8.onnx")],
+                      e2e=[e / "step.int8.onnx"],  # issue 23: push vs the step model alone
                       extra=[torch_runner_for(run)], progress=True)
         print(format_table(r), flush=True)
         print("run_latency: the ORT models again with spinning on ...", file=sys.stderr,
