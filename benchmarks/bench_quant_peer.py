@@ -195,6 +195,10 @@ def markdown(report: dict) -> str:
 
     reps = report["latency"]
     env = reps[0]["environment"]
+    model_line = f"Model: the run {report['run']}." if report.get("run") else (
+        f"Model: default architecture trained {report['epochs']} epoch(s) on a synthetic drive "
+        f"of {report['frames']} frames: enough for the mechanism, not for the recipe's "
+        "accuracy on real data.")
     lines = [
         "# The quantization peer: our INT8 recipe vs NNCF", "",
         f"Made by `{report['command']}`. Host: {env['cpu']['model']} (flags: {cpu_flags(env)}), "
@@ -202,9 +206,7 @@ def markdown(report: dict) -> str:
         f"{', '.join(str(r['environment']['load_average_1m']) for r in reps)} at the end of "
         "each repeat: a shared, loaded machine, so absolute times are noisy; compare the ratios "
         "within a repeat.", "",
-        f"Model: default architecture trained {report['epochs']} epoch(s) on a synthetic drive "
-        f"of {report['frames']} frames: enough for the mechanism, not for the recipe's accuracy "
-        f"on real data. Calibration: the {report['calibration']['windows']} training-split "
+        model_line + f" Calibration: the {report['calibration']['windows']} training-split "
         f"windows our export used (SHA-256 {report['calibration']['sha256'][:12]}, equal to "
         f"export.json's: {report['calibration']['sha256_matches_export']}). ADE on "
         f"{report['accuracy_windows']} test windows.", "",
@@ -253,16 +255,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=30)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--run", type=Path, help="a trained run folder (default: train one)")
+    ap.add_argument("--data", type=Path, help="with --run: its recording (800x600 frames)")
     ap.add_argument("--out", type=Path, default=_fixtures.ROOT / "benchmarks" / "results")
     args = ap.parse_args(argv)
+    if (args.run is None) != (args.data is None):
+        ap.error("--run and --data go together")
 
     from edgetraj.atomic import write_json, write_text
 
     with tempfile.TemporaryDirectory(prefix="edgetraj-quant-peer-") as tmp:
         work = Path(tmp)
-        rec = _fixtures.synthetic_recording(work / "rec", n_frames=args.frames)
-        print("bench_quant_peer: training ...", file=sys.stderr, flush=True)
-        run, _ = _fixtures.fresh_run(work, rec, [f"train.epochs={args.epochs}"])
+        if args.run:
+            run, rec = args.run, args.data
+        else:
+            rec = _fixtures.synthetic_recording(work / "rec", n_frames=args.frames)
+            print("bench_quant_peer: training ...", file=sys.stderr, flush=True)
+            run, _ = _fixtures.fresh_run(work, rec, [f"train.epochs={args.epochs}"])
         print("bench_quant_peer: exporting (our recipe) ...", file=sys.stderr, flush=True)
         exp = export_capturing_calibration(run, work / "export", args.calib_samples)
         e = work / "export"
@@ -276,6 +285,7 @@ def main(argv: list[str] | None = None) -> int:
         report = {
             "command": "python benchmarks/bench_quant_peer.py " + " ".join(argv or sys.argv[1:]),
             "frames": args.frames, "epochs": args.epochs, "threads": args.threads,
+            "run": str(args.run) if args.run else None,
             "calibration": {"windows": cal["windows"], "sha256": cal["sha256"],
                             "sha256_matches_export": cal["sha256"] ==
                             exp["report"]["quantization"]["calib_data_sha256"]},

@@ -259,6 +259,8 @@ def test_openvino_bad_hint_is_one_line(models):
     assert compile_config(2, "latency")["PERFORMANCE_HINT"] == "LATENCY"
     with pytest.raises(EdgetrajError, match="unknown 'fast'"):
         openvino_runner(models["model.int8"], 1, 1, InputPool(1), hint="fast")
+    with pytest.raises(EdgetrajError, match="--openvino-hint fast: one of auto"):
+        run_bench([models["model.int8"]], openvino_hint="fast", **FAST)  # even without OV
 
 
 # --------------------------------------------------------------------------- fastest runtime

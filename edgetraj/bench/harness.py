@@ -35,7 +35,7 @@ from edgetraj.bench.e2e import e2e_runner, preprocess_runner
 from edgetraj.bench.environment import environment
 from edgetraj.bench.format import format_markdown, format_table
 from edgetraj.bench.inputs import SEED, InputPool
-from edgetraj.bench.ov_runner import openvino_runner
+from edgetraj.bench.ov_runner import HINTS, openvino_runner
 from edgetraj.bench.pinning import pin_cores, pin_process, restore_affinity, threads_on
 from edgetraj.bench.runners import ORT_IO_BINDING, streaming_runner, window_runner
 from edgetraj.bench.stats import latency_stats, per_round_ratio_median
@@ -85,6 +85,8 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
     for name, v, lo in (("--warmup", warmup, 0), ("--runs", runs, 1), ("--batch", batch, 1)):
         if not isinstance(v, int) or isinstance(v, bool) or v < lo:
             raise EdgetrajError(f"{name} {v}: must be a whole number >= {lo}")
+    if openvino_hint not in HINTS:
+        raise EdgetrajError(f"--openvino-hint {openvino_hint}: one of {', '.join(HINTS)}")
     models, openvino = [os.fspath(m) for m in models], [os.fspath(m) for m in openvino]
     pairs = _streaming_pairs(streaming)
     e2e = [os.fspath(m) if isinstance(m, (str, os.PathLike)) else tuple(m) for m in e2e]
