@@ -150,7 +150,9 @@ def test_step_model_is_timed_as_one_push_with_its_state_fed_back(models):
     one, not zeros)."""
     r = run_bench([models["model.int8"], models["step.int8"]], **FAST)
     s = r["models"][1]
-    assert s["kind"] == "step" and s["name"] == "step step.int8.onnx"
+    # fed through IO binding by default (runners.ORT_IO_BINDING), and named so
+    assert s["kind"] == "step" and s["name"] == "step step.int8.onnx (io binding)"
+    assert "io binding" in s["feed"]
     assert s["frame_shape"] == [1, 48, 64, 3] and s["state_shape"] == [2, 2, 32]
     assert s["runs"] == FAST["runs"] and s["precision"] == "int8"
     with pytest.raises(EdgetrajError, match="batch fixed at 1"):
@@ -162,7 +164,7 @@ def test_step_model_is_timed_as_one_push_with_its_state_fed_back(models):
     pool = InputPool(1)
     runner = step_runner(models["step.fp32"], make_session(models["step.fp32"], 1), 1, 1, pool,
                          False)
-    first = [runner.step(0) for _ in range(4)]
+    first = [np.array(runner.step(0)) for _ in range(4)]  # a bound output buffer: copy it
     assert not np.allclose(first[0], first[3])  # same frame, different states
     np.testing.assert_allclose(first[2], first[3], atol=1e-6)  # n_past = 3: the state is full
 
@@ -195,7 +197,10 @@ STAT_KEYS = {"p50_ms", "p90_ms", "p99_ms", "mean_ms", "std_ms", "min_ms", "max_m
 def test_result_keys_and_environment(models):
     r = run_bench([models["model.int8"]], threads=1, batch=2, **FAST,
                   streaming=(models["encoder.int8"], models["temporal.int8"]))
-    assert set(r) == {"models", "reference", "skipped", "settings", "memory", "environment"}
+    assert set(r) == {"models", "reference", "skipped", "settings", "memory", "environment",
+                      "e2e", "fastest_runtime"}
+    assert r["e2e"] == []  # no --e2e asked for
+    assert list(r["fastest_runtime"]) == [str(models["model.int8"])]  # streaming: no path
     for m in r["models"]:
         assert STAT_KEYS <= set(m) and m["runs"] == FAST["runs"]
         assert m["p50_ms"] <= m["p90_ms"] <= m["p99_ms"] and m["min_ms"] <= m["p50_ms"]
@@ -415,7 +420,7 @@ def test_openvino_is_skipped_with_a_note_or_run(models, odd_models):
         assert "skipped" in format_table(r)
     else:
         assert r["models"][1]["kind"] == "openvino" and r["models"][1]["runs"] == FAST["runs"]
-        assert r["models"][1]["input_shape"] == r["models"][0]["input_shape"]
+        assert r["models"][1]["input_shapes"]["frames"] == r["models"][0]["input_shape"]
         with pytest.raises(EdgetrajError, match="not a window model"):
             run_bench([], openvino=[odd_models["float_input"]], **FAST)
 

@@ -98,7 +98,11 @@ def test_constraints_npu_differs_from_constraints_only_where_it_says():
             r"^([A-Za-z0-9_.\-]+)==(\S+)", (ROOT / path).read_text(), re.M)}
 
     base, npu = pins("constraints.txt"), pins("constraints-npu.txt")
-    assert {k for k in base if npu.get(k) != base[k]} == {"typing-extensions"}
+    # typing_extensions is the reason for the file; pydantic 2.12+ (the sweep extra's, never
+    # installed in .venv-npu) needs typing_extensions >= 4.14, so the npu venv keeps its own
+    differ = {k for k in base if k in npu and npu[k] != base[k]}
+    assert differ <= {"typing-extensions", "pydantic", "pydantic-core", "typing-inspection"}
+    assert "typing-extensions" in differ
     assert npu["litert-torch"] == "0.10.0" and npu["ethos-u-vela"] == "5.2.0"
 
 
