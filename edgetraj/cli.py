@@ -160,30 +160,49 @@ def inspect(data, quick, as_json):
               help="Windows (or frames) per inference call.")
 @click.option("--spinning", type=click.Choice(["auto", "on", "off"]), default="auto",
               show_default=True, help="ORT thread spinning (auto: see docs/bench.md).")
+@click.option("--e2e", "e2e", multiple=True, type=click.Path(), metavar="MODEL",
+              help="Also time Predictor.push on 800x600 camera frames (preprocess + model + "
+                   "state) beside MODEL alone and preprocess_frame alone (repeatable).")
+@click.option("--litert", "litert", multiple=True, type=click.Path(), metavar="MODEL.tflite",
+              help="Also time this .tflite in the LiteRT interpreter (XNNPACK; the Arm-CPU "
+                   "path; the 'npu' extra; repeatable).")
+@click.option("--openvino-hint", type=click.Choice(["auto", "latency", "none"]),
+              default="auto", show_default=True,
+              help="OpenVINO performance hint (auto: whichever is faster, recorded).")
+@click.option("--io-binding", type=click.Choice(["auto", "on", "off"]), default="auto",
+              show_default=True,
+              help="ORT IO binding (auto: on for step models, where it measured faster).")
 @_json_option
 @click.option("--markdown", is_flag=True, help="Print a markdown table.")
 @_quiet_option
 def bench(models, streaming, torch_run, openvino, data, threads, warmup, runs, batch, spinning,
-          as_json, markdown, quiet):
+          e2e, litert, openvino_hint, io_binding, as_json, markdown, quiet):
     """Latency of ONNX models on pinned cores, interleaved run by run, side by side."""
     from edgetraj.bench.harness import format_markdown, format_table, run_bench
 
     if as_json and markdown:
         raise EdgetrajError("--json and --markdown: choose one")
-    n = len(models) + len(streaming) + len(openvino) + (torch_run is not None)
+    n = (len(models) + len(streaming) + len(openvino) + (torch_run is not None) + 3 * len(e2e)
+         + len(litert))
     if n == 0:
         raise EdgetrajError("bench: nothing to time: give --model MODEL.onnx, --streaming "
-                            "ENCODER TEMPORAL, --openvino MODEL.onnx or --torch RUN")
+                            "ENCODER TEMPORAL, --openvino MODEL.onnx, --e2e MODEL, --litert "
+                            "MODEL.tflite or --torch RUN")
     extra = []
     if torch_run is not None:
         from edgetraj.train.torch_bench import torch_runner_for
 
         extra.append(torch_runner_for(torch_run))
+    if litert:
+        from edgetraj.bench.litert_runner import litert_runner_for
+
+        extra += [litert_runner_for(m) for m in litert]
+    on_off = {"auto": None, "on": True, "off": False}
     r = run_bench(list(models), threads=threads, warmup=warmup, runs=runs, batch=batch,
                   streaming=[tuple(p) for p in streaming], extra=extra, data=data,
                   progress=not quiet and (warmup + runs) * n >= 2000,
-                  openvino=list(openvino), spinning={"auto": None, "on": True,
-                                                     "off": False}[spinning])
+                  openvino=list(openvino), spinning=on_off[spinning], e2e=list(e2e),
+                  openvino_hint=openvino_hint, io_binding=on_off[io_binding])
     _print_result(r, as_json, format_markdown if markdown else format_table)
 
 
