@@ -7,6 +7,7 @@ briefly: latency does not depend on how well a model is trained.
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -39,6 +40,16 @@ def fresh_export(run: Path, out: Path, streaming: bool = True) -> dict:
     from edgetraj.export.pipeline import export_run
 
     return export_run(run, out, int8=True, streaming=streaming, calib_samples=16)
+
+
+def export_or_fresh(work: Path, rec: Path, export: Path | None, who: str) -> Path:
+    """`export` if given, else a fresh short run trained on `rec` and exported into `work`."""
+    if export is not None:
+        return export
+    print(f"{who}: training and exporting ...", file=sys.stderr, flush=True)
+    run, _ = fresh_run(work, rec)
+    fresh_export(run, work / "export")
+    return work / "export"
 
 
 def cpu_model() -> str:

@@ -64,12 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         work = Path(tmp)
         try:
             rec = args.data or _fixtures.synthetic_recording(work / "rec")
-            e = args.export
-            if e is None:
-                print("bench_e2e: training and exporting ...", file=sys.stderr, flush=True)
-                run, _ = _fixtures.fresh_run(work, rec)
-                _fixtures.fresh_export(run, work / "export")
-                e = work / "export"
+            e = _fixtures.export_or_fresh(work, rec, args.export, "bench_e2e")
             r = run_bench([], threads=args.threads, warmup=args.warmup, runs=args.runs,
                           data=None if args.noise else rec,
                           e2e=[e / "step.int8.onnx", e / "step.fp32.onnx"], progress=True)

@@ -268,12 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="edgetraj-peers-") as tmp:
         work = Path(tmp)
         rec = _fixtures.synthetic_recording(work / "rec")
-        e = args.export
-        if e is None:
-            print("bench_peers: training and exporting ...", file=sys.stderr, flush=True)
-            run, _ = _fixtures.fresh_run(work, rec)
-            _fixtures.fresh_export(run, work / "export")
-            e = work / "export"
+        e = _fixtures.export_or_fresh(work, rec, args.export, "bench_peers")
         results = [] if args.check_only else comparison(e, rec, args)
         io_passes = [] if args.check_only else io_binding_pass(e, rec, args)
         checks = cross_check(e, args)
