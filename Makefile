@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-scale test-npu lint bench clean
+.PHONY: venv demo test test-scale test-npu test-bench lint bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -42,6 +42,11 @@ $(NPU_STAMP): pyproject.toml constraints-npu.txt
 
 test-npu: $(NPU_STAMP)
 	$(NPU_VENV)/bin/python -m pytest -q tests/test_npu.py
+
+# The peers (OpenVINO, NNCF): installs the bench extra, runs their tests (no timing goals).
+test-bench: $(STAMP)
+	$(BIN)/pip install -q -c constraints.txt -e '.[bench]'
+	$(BIN)/python -m pytest -q tests/test_bench_peers.py
 
 bench: $(STAMP)
 	$(BIN)/pip install -q -c constraints.txt -e '.[bench]'

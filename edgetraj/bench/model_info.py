@@ -1,25 +1,27 @@
-"""What bench reads from a model besides its graph: the edgetraj metadata, parsed by the
-model contract (edgetraj/runtime/model_spec.py, ModelSpec), and the concrete shape of an
-input. The one place in bench that does."""
+"""What bench reads from a model besides its graph: the edgetraj metadata (keys named by the
+model contract, edgetraj/runtime/model_spec.py) and the concrete shape of an input. The one
+place in bench that does."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
 from edgetraj.errors import EdgetrajError
-from edgetraj.runtime.model_spec import PREFIX, ModelSpec
+from edgetraj.runtime.model_spec import PREFIX
 
 # an image input's dims after the batch: metadata keys where they may be symbolic, else sizes
 FRAME_DIMS = (PREFIX + "image_height", PREFIX + "image_width", 3)
 WINDOW_DIMS = (PREFIX + "n_past", *FRAME_DIMS)
 
 
-def metadata(sess, where: str = "model") -> dict:
-    """The export's metadata as ModelSpec reads it (edgetraj.kind, .precision, .n_past, ...;
-    broken metadata is one line naming the file), or {} for a model without any (a foreign
-    ONNX file bench may still time)."""
-    spec = ModelSpec.from_session(sess, where, missing_ok=True)
-    return {} if spec is None else spec.to_props()
+def metadata(sess) -> dict:
+    """The export's custom metadata (edgetraj.kind, .precision, .n_past, ...), or {}. Read
+    as raw strings, not through ModelSpec: bench also times foreign or partly annotated
+    graphs, whose missing keys it fills from the graph's own shapes."""
+    try:
+        return dict(sess.get_modelmeta().custom_metadata_map)
+    except Exception:
+        return {}
 
 
 def meta_int(meta: dict, key: str) -> int | None:
