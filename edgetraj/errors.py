@@ -25,3 +25,10 @@ def describe_os_error(e: OSError) -> str:
     paths = [str(p) for p in (e.filename, e.filename2) if p is not None]
     where = " -> ".join(paths)
     return f"{where}: {reason[0].lower() + reason[1:]}" if where else reason
+
+
+def first_line(e: BaseException) -> str:
+    """The first line of an exception's message (a library's may run to pages), or its type's
+    name when the message is empty: what a one-line error quotes of a cause."""
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__

@@ -19,7 +19,7 @@ import numpy as np
 
 from edgetraj.budget import onnx_light as onnx  # not `import onnx`: start-up (onnx_light)
 from edgetraj.budget.onnx_light import TensorProto, helper, numpy_helper
-from edgetraj.errors import EdgetrajError
+from edgetraj.errors import EdgetrajError, first_line
 
 _SMALL_CONST_ELEMENTS = 4096
 
@@ -124,7 +124,7 @@ def infer_shapes(path, model: onnx.ModelProto, batch: int = 1,
             try:
                 inferred = onnx.shape_inference.infer_shapes(light, strict_mode=False)
             except Exception as e:  # a type or rank error in the model itself
-                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                first = first_line(e)
                 raise EdgetrajError(f"{path}: onnx shape inference failed: {first}") from None
         shapes = _read_shapes(inferred) | forced
         added = _apply_rules(inferred, shapes) + _fix_ceil_pools(inferred, shapes, forced)

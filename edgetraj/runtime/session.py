@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import os
 
-from edgetraj.errors import EdgetrajError
+from edgetraj.errors import EdgetrajError, first_line
 
 OPTIMIZATION_LEVELS = ("disable", "basic", "extended", "layout", "all")
 
@@ -79,7 +79,7 @@ def make_session(path: str | os.PathLike, threads: int = 2, spinning: bool = Tru
     try:
         return ort.InferenceSession(path, sess_options=so, providers=["CPUExecutionProvider"])
     except Exception as e:  # ORT raises its own Fail/InvalidGraph/... types
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        first = first_line(e)
         raise EdgetrajError(f"{path}: cannot load ONNX model: {first[:300]}") from e
 
 

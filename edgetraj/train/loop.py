@@ -33,7 +33,7 @@ from edgetraj.config import Config, config_from_json, save_config
 from edgetraj.data.dataset import Dataset, check_finite, load_dataset
 from edgetraj.data.stops import stopping_windows
 from edgetraj.data.windows import Windows
-from edgetraj.errors import EdgetrajError
+from edgetraj.errors import EdgetrajError, first_line
 from edgetraj.train.model import TrajectoryNet, build_model, count_parameters
 from edgetraj.train.run_folder import (
     STATE,
@@ -279,7 +279,7 @@ def _resume_state(out: Path, model: TrajectoryNet, opt, rng: np.random.Generator
         _optimizer_from_tensors(opt, _load_tensors(out / "optimizer.safetensors", what),
                                 st["optimizer"])
     except (RuntimeError, KeyError, ValueError, TypeError) as e:
-        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+        first = first_line(e)[:200]
         raise EdgetrajError(f"{out}: last.safetensors/optimizer.safetensors do not match the "
                             f"run's config ({first}); {what}") from None
     try:
