@@ -23,7 +23,8 @@ from edgetraj.eval.baselines import all_baselines
 from edgetraj.eval.safety import safety_report
 
 
-def _savefig(fig, path: Path) -> None:
+def save_figure(fig, path: Path) -> None:
+    """A matplotlib figure as a PNG, written atomically."""
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
 
@@ -86,7 +87,7 @@ def tagged_paths_figure(ds, w, preds: dict[str, np.ndarray], path: Path) -> list
         ax.set_ylabel("y left (m)")
     axes[0][0].legend(fontsize=8, loc="lower left")
     fig.suptitle("Test split: ground truth vs predicted future positions (ego frame, +0.5 s steps)")
-    _savefig(fig, path)
+    save_figure(fig, path)
     plt.close(fig)
     return [t for t, _ in chosen]
 
@@ -128,7 +129,7 @@ def speed_profile_figure(rec_t, rec_speed_kmh, w, preds: dict[str, np.ndarray], 
     ax.set_ylim(bottom=-1)
     ax.legend(fontsize=8)
     ax.set_title("Approaching a zebra crossing with a pedestrian (test split)")
-    _savefig(fig, path)
+    save_figure(fig, path)
     plt.close(fig)
     return {"t_s": float(centre - t0), "windows": int(len(sel))}
 
@@ -153,7 +154,7 @@ def int8_error_figure(w, fp32: np.ndarray, int8: np.ndarray, path: Path) -> dict
     ax2.set_xlabel("max |INT8 - FP32| over the horizon (cm)")
     ax2.set_title(f"median {np.median(d) * 100:.1f} cm, max {d.max() * 100:.1f} cm", fontsize=9)
     fig.suptitle("INT8 vs FP32 on the test split")
-    _savefig(fig, path)
+    save_figure(fig, path)
     plt.close(fig)
     return {"fp32_ade_m": float(a.mean()), "int8_ade_m": float(b.mean()),
             "int8_minus_fp32_max_m": {"median": float(np.median(d)), "max": float(d.max())}}

@@ -82,7 +82,9 @@ def check_reachable(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
                             "this machine") from None
 
 
-def _first_line(e: BaseException) -> str:
+def describe_cause(e: BaseException) -> str:
+    """The cause's type and the first line of its message (Ray wraps a task's error: the
+    type says what failed)."""
     text = str(e).strip()
     return f"{type(e).__name__}: {text.splitlines()[0] if text else ''}".rstrip(": ")
 
@@ -113,7 +115,7 @@ def ray_session(address: str | None = None, workers: int | None = None,
         # worker output stays in Ray's session logs: on the terminal it would break the bar
         ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING, **kwargs)
     except Exception as e:  # Ray raises ConnectionError, RuntimeError, ValueError...
-        raise EdgetrajError(f"ray cluster at {address}: cannot connect ({_first_line(e)})"
+        raise EdgetrajError(f"ray cluster at {address}: cannot connect ({describe_cause(e)})"
                             ) from None
     try:
         start_s = time.perf_counter() - t0

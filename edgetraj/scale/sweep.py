@@ -277,9 +277,9 @@ def _error_line(error) -> str | None:
     """One line of a trial error Ray reports (its cause: the worker's own exception)."""
     if error is None:
         return None
-    from edgetraj.scale.session import _first_line
+    from edgetraj.scale.session import describe_cause
 
-    return _first_line(getattr(error, "cause", None) or error)
+    return describe_cause(getattr(error, "cause", None) or error)
 
 
 def _finish(out: Path, rows: list[dict], settings: TrialSettings, meta: dict, seconds: float,

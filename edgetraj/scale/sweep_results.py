@@ -128,7 +128,7 @@ def pareto_plot(path: Path, rows: list[dict], device: str, fps: float) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from edgetraj.eval.report import _savefig
+    from edgetraj.eval.report import save_figure
 
     judged = [r for r in rows if r["status"] == "completed" and r["device_time_ms"]]
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
@@ -154,5 +154,5 @@ def pareto_plot(path: Path, rows: list[dict], device: str, fps: float) -> None:
                  + (f" ({others} pruned, stopped or failed)" if others else ""), fontsize=10)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    _savefig(fig, path)
+    save_figure(fig, path)
     plt.close(fig)

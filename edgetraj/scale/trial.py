@@ -69,9 +69,9 @@ def run_trial(settings: TrialSettings, drawn: dict, trial_dir: Path,
             row |= _judge_int8(trial_dir, settings)
             row["status"] = "completed"
     except Exception as e:  # a trial's fault is its row, never the sweep's end
-        from edgetraj.scale.session import _first_line
+        from edgetraj.scale.session import describe_cause
 
-        row |= {"status": "failed", "feasible": None, "error": _first_line(e)}
+        row |= {"status": "failed", "feasible": None, "error": describe_cause(e)}
         write_text(trial_dir / "error.txt", traceback.format_exc())
     row |= {"final": True, "seconds": time.perf_counter() - t0,
             "objective": objective(row) if row["status"] != "failed" else None}
