@@ -43,13 +43,16 @@ def _alive(pid: int) -> bool:
 
 
 @contextlib.contextmanager
-def _naming(target: Path) -> Iterator[None]:
-    """A file-system error while making a temporary name reports the target the user gave,
-    not our hidden temporary name."""
+def _naming(target: Path, within: Path | None = None) -> Iterator[None]:
+    """A file-system error reports the target the user gave, not our hidden temporary name:
+    every error (within None: while making the temporary), or one that names no file (a
+    write() on a full disk) or a file inside `within` (the temporary being written)."""
     try:
         yield
     except OSError as e:
-        raise OSError(e.errno, e.strerror, str(target)) from None
+        if within is None or e.filename is None or str(e.filename).startswith(str(within)):
+            raise OSError(e.errno, e.strerror, str(target)) from None
+        raise
 
 
 def sweep_stale_temps(path: str | os.PathLike) -> list[Path]:
@@ -89,13 +92,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     tmp = Path(tmp)
     tmp.chmod(0o666 & ~_umask())  # mkstemp makes 0600; artefacts get the usual permissions
     try:
-        yield tmp
-        os.replace(tmp, path)
-    except OSError as e:
-        # a full disk while writing (a write() error names no file): name the target
-        if e.filename in (str(tmp), tmp, None):
-            raise OSError(e.errno, e.strerror, str(path)) from None
-        raise
+        with _naming(path, within=tmp):
+            yield tmp
+            os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -141,6 +140,11 @@ def _plain(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def _plain_key(k):
+    # json accepts str, int, float, bool and None keys; a numpy integer key becomes an int
+    return k.item() if hasattr(k, "item") else k
+
+
 def temp_directory(beside: str | os.PathLike) -> Path:
     """A new temporary folder named for `beside` (swept like the others once its writer is
     gone); the caller renames or removes it."""
@@ -152,11 +156,6 @@ def temp_directory(beside: str | os.PathLike) -> Path:
                                     dir=beside.parent))
     tmp.chmod(0o777 & ~_umask())  # mkdtemp makes 0700
     return tmp
-
-
-def _plain_key(k):
-    # json accepts str, int, float, bool and None keys; a numpy integer key becomes an int
-    return k.item() if hasattr(k, "item") else k
 
 
 @contextlib.contextmanager
@@ -175,12 +174,8 @@ def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterat
         raise EdgetrajError(f"{path}: folder is not empty (pass --overwrite to replace it)")
     tmp = temp_directory(path)
     try:
-        try:
+        with _naming(path, within=tmp):  # a full disk while building: name `path`
             yield tmp
-        except OSError as e:  # a full disk while building: name the folder the user gave
-            if e.filename is None or str(e.filename).startswith(str(tmp)):
-                raise OSError(e.errno, e.strerror, str(path)) from None
-            raise
         if path.exists():
             old = path.with_name(f".{path.name}.old-{os.getpid()}")
             os.replace(path, old)
