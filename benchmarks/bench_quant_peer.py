@@ -147,7 +147,8 @@ def accuracy(candidates: dict[str, dict], ds, w, threads: int) -> dict:
     predictions are from the FP32 model's on that runtime (mean |difference|, metres). The
     spread of the FP32 predictions over the windows says whether the briefly trained model
     looks at its input at all (a model that answers the same path for every window hides
-    quantization error in its ADE)."""
+    quantization error in its ADE). The signed mean error at the horizon's last step (x
+    forward, y left) says whether a quantizer's change of ADE is a systematic shift."""
     from edgetraj.eval.metrics import summary
     from edgetraj.runtime.batch_predict import onnx_predict
 
@@ -159,7 +160,9 @@ def accuracy(candidates: dict[str, dict], ds, w, threads: int) -> dict:
         s, ref = summary(preds[name], w.target), preds[f"fp32 {c['runtime']}"]
         out[name] = {"ade_m": s["ade_m"], "fde_m": s["fde_m"], "windows": len(w),
                      "vs_fp32_mean_abs_m": float(np.abs(preds[name] - ref).mean()),
-                     "fp32_spread_m": float(ref.std(axis=0).mean())}
+                     "fp32_spread_m": float(ref.std(axis=0).mean()),
+                     "last_step_bias_m": [float(v) for v in
+                                          (preds[name] - w.target)[:, -1].mean(axis=0)]}
     return out
 
 
@@ -211,8 +214,8 @@ def markdown(report: dict) -> str:
         f"export.json's: {report['calibration']['sha256_matches_export']}). ADE on "
         f"{report['accuracy_windows']} test windows.", "",
         "| model | quantizer | runtime | p50 ms per repeat | p50 / FP32 on the same runtime "
-        "| test ADE m | ADE vs FP32 | mean abs diff to FP32 m |",
-        "|---|---|---|---|---|---:|---:|---:|"]
+        "| test ADE m | ADE vs FP32 | mean abs diff to FP32 m | last-step bias x, y m |",
+        "|---|---|---|---|---|---:|---:|---:|---:|"]
     for name, c in report["candidates"].items():
         ref = f"fp32 {c['runtime']}"
         p50 = [r["p50_ms"][name] for r in reps]
@@ -222,7 +225,9 @@ def markdown(report: dict) -> str:
                      f"{' / '.join(f'{v:.3f}' for v in p50)} | "
                      f"{' / '.join(f'{v:.2f}' for v in ratio)} | {a:.4f} | "
                      f"{100 * (a - a32) / a32:+.2f} % | "
-                     f"{report['accuracy'][name]['vs_fp32_mean_abs_m']:.4f} |")
+                     f"{report['accuracy'][name]['vs_fp32_mean_abs_m']:.4f} | "
+                     + ", ".join(f"{v:+.3f}" for v in report["accuracy"][name].get(
+                         "last_step_bias_m", [])) + " |")
     spread = report["accuracy"]["fp32 onnxruntime"]["fp32_spread_m"]
     lines += ["", f"Spread of the FP32 predictions over the test windows (std, mean over "
               f"horizon and axes): {spread:.3f} m.", "",
