@@ -34,7 +34,14 @@ from pathlib import Path
 
 import numpy as np
 
-from edgetraj.data.frames import cache_dir, decode_frame, preprocess_frame, read_frame
+from edgetraj.data.frames import (
+    FramePreprocessor,
+    cache_dir,
+    decode_frame,
+    preprocess_frame,
+    read_frame,
+    resize_steps,
+)
 from edgetraj.errors import EdgetrajError
 
 STORE_VERSION = "store-v2"  # bump when the file layout or the sidecar changes
@@ -52,7 +59,8 @@ def _code_fingerprint() -> str:
     import cv2
 
     try:
-        code = inspect.getsource(preprocess_frame) + inspect.getsource(read_frame)
+        code = "".join(inspect.getsource(f) for f in (preprocess_frame, resize_steps,
+                                                        FramePreprocessor, read_frame))
     except (OSError, TypeError):  # no source shipped (a frozen build): the version alone
         code = "no-source"
     return f"{STORE_VERSION}|cv2 {cv2.__version__}|" + hashlib.sha256(code.encode()).hexdigest()

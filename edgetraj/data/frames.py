@@ -6,10 +6,12 @@ trained on. One rule for the camera's frames everywhere (train, export, predict)
 size is accepted and resized here (`check_frame_size`), and all frames of one recording
 must share one size (`decode_frame` callers compare against the first). Resizing averages
 (a plain 6x subsample would alias thin lane markings away): halvings by area while the frame
-is at least twice the target, then one bilinear step of less than 2x, where every source
-pixel still contributes. That is OpenCV's fast path: 800x600 -> 128x96 costs about a seventh
-of a direct INTER_AREA at the non-integer factor 6.25, and differs from it by 0.06 grey
-levels on average (docs/results.md, "Preprocessing").
+is at least twice the target (bilinear at exactly 2x: the same bytes, faster), then one
+bilinear step of less than 2x, where every source pixel still contributes. That is
+OpenCV's fast path: 800x600 -> 128x96 costs about a seventh of a direct INTER_AREA at the
+non-integer factor 6.25, and differs from it by 0.06 grey levels on average
+(docs/results.md, "Preprocessing"). `FramePreprocessor` is the same function for a stream,
+into buffers it keeps (the deployed Predictor).
 
 A recording's frames are decoded once into the frame store (edgetraj.data.frame_store: one
 memory-mapped .npy per recording and size, keyed by the table, the images' sizes and mtimes,
@@ -28,18 +30,56 @@ from edgetraj.errors import EdgetrajError
 
 def preprocess_frame(bgr: np.ndarray, width: int, height: int, source: str = "frame") -> np.ndarray:
     """An OpenCV BGR image (any size, 3 channels, uint8) -> RGB uint8 (height, width, 3)."""
+    return FramePreprocessor(width, height)(bgr, source)
+
+
+def resize_steps(src_width: int, src_height: int, width: int, height: int) -> list[tuple]:
+    """The resizes `preprocess_frame` makes: ((width, height), OpenCV interpolation) each.
+    An exact halving uses bilinear sampling: at 2x it averages the same 2x2 block with the
+    same rounding ((sum + 2) >> 2) as INTER_AREA, bit-exactly (tests/test_runtime.py checks
+    every pair of pixel values), and 1.4x faster; an odd size halves by area as before."""
     import cv2
 
-    if not isinstance(bgr, np.ndarray) or bgr.dtype != np.uint8:
-        raise EdgetrajError(f"{source}: expected a uint8 image array")
-    if bgr.ndim != 3 or bgr.shape[2] != 3:
-        raise EdgetrajError(f"{source}: expected 3 colour channels, got shape {bgr.shape}")
-    check_frame_size(bgr.shape[1], bgr.shape[0], source)
-    while bgr.shape[1] >= 2 * width and bgr.shape[0] >= 2 * height:
-        bgr = cv2.resize(bgr, (bgr.shape[1] // 2, bgr.shape[0] // 2), interpolation=cv2.INTER_AREA)
-    if bgr.shape[:2] != (height, width):
-        bgr = cv2.resize(bgr, (width, height), interpolation=cv2.INTER_LINEAR)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    steps, w, h = [], src_width, src_height
+    while w >= 2 * width and h >= 2 * height:
+        exact = w % 2 == 0 and h % 2 == 0
+        w, h = w // 2, h // 2
+        steps.append(((w, h), cv2.INTER_LINEAR_EXACT if exact else cv2.INTER_AREA))
+    if (w, h) != (width, height):
+        steps.append(((width, height), cv2.INTER_LINEAR))
+    return steps
+
+
+class FramePreprocessor:
+    """`preprocess_frame` for a stream of frames: the same steps into buffers allocated on
+    the first frame of a size, and the RGB result into `out` if given (the Predictor passes
+    its model input buffer), so a frame allocates nothing: 0.74x the time of allocating
+    ones on 800x600 (docs/bench.md, issue 23)."""
+
+    def __init__(self, width: int, height: int):
+        self.width, self.height = width, height
+        self._shape: tuple | None = None
+        self._steps: list[tuple] = []
+
+    def __call__(self, bgr: np.ndarray, source: str = "frame",
+                 out: np.ndarray | None = None) -> np.ndarray:
+        import cv2
+
+        if not isinstance(bgr, np.ndarray) or bgr.dtype != np.uint8:
+            raise EdgetrajError(f"{source}: expected a uint8 image array")
+        if bgr.ndim != 3 or bgr.shape[2] != 3:
+            raise EdgetrajError(f"{source}: expected 3 colour channels, got shape {bgr.shape}")
+        if bgr.shape != self._shape:
+            check_frame_size(bgr.shape[1], bgr.shape[0], source)
+            self._steps = [(size, interp, np.empty((size[1], size[0], 3), np.uint8))
+                           for size, interp in resize_steps(bgr.shape[1], bgr.shape[0],
+                                                            self.width, self.height)]
+            self._shape = bgr.shape
+        for size, interp, buf in self._steps:
+            bgr = cv2.resize(bgr, size, dst=buf, interpolation=interp)
+        if out is None:
+            out = np.empty((self.height, self.width, 3), np.uint8)
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out)
 
 
 def check_frame_size(width: int, height: int, source: str = "frame") -> None:
