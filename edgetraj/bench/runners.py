@@ -14,6 +14,7 @@ from edgetraj.bench.inputs import InputPool
 from edgetraj.bench.model_info import FRAME_DIMS, WINDOW_DIMS, input_shape, meta_int, metadata
 from edgetraj.bench.timing import Runner
 from edgetraj.errors import EdgetrajError
+from edgetraj.runtime.session import BoundSession
 
 # ORT through IO binding (BoundSession) or sess.run, by model kind, when not asked: measured
 # side by side, each model alone with its twin, 5 repeats of 600-1000 rounds at load ~2-3
@@ -61,39 +62,6 @@ def window_feeds(path, sess, batch: int, pool: InputPool):
     frames = pool.windows(shape)
     side = _float_inputs(path, sess, {img.name}, batch, shape[1], pool)
     return meta, shape, pool.feeds({img.name: frames, **side})
-
-
-class BoundSession:
-    """ORT's IO binding on preallocated buffers: each input bound once to a numpy buffer
-    that new data is copied into (as a camera driver would write into it), each output to a
-    preallocated array where its shape is known, so a run allocates nothing. `run(feed)`
-    returns the outputs in graph order."""
-
-    def __init__(self, sess, first_feed: dict[str, np.ndarray], batch: int):
-        self.sess, self.binding = sess, sess.io_binding()
-        self.inputs = {k: np.zeros_like(v) for k, v in first_feed.items()}
-        for k, buf in self.inputs.items():
-            self.binding.bind_cpu_input(k, buf)
-        self.outputs: dict[str, np.ndarray | None] = {}
-        for out in sess.get_outputs():
-            shape = [batch if k == 0 and not isinstance(d, int) else d
-                     for k, d in enumerate(out.shape)]
-            if _is_float32(out) and all(isinstance(d, int) and d > 0 for d in shape):
-                arr = np.zeros(shape, np.float32)
-                self.binding.bind_output(out.name, "cpu", 0, np.float32, arr.shape,
-                                         arr.ctypes.data)
-                self.outputs[out.name] = arr
-            else:  # shape unknown before the run: ORT allocates it
-                self.binding.bind_output(out.name, "cpu")
-                self.outputs[out.name] = None
-
-    def run(self, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
-        for k, v in feed.items():
-            np.copyto(self.inputs[k], v)
-        self.sess.run_with_iobinding(self.binding)
-        if all(v is not None for v in self.outputs.values()):
-            return list(self.outputs.values())
-        return self.binding.copy_outputs_to_cpu()
 
 
 def _ort_feed_info(io_binding: bool) -> str:

@@ -34,10 +34,9 @@ from pathlib import Path
 import numpy as np
 
 from edgetraj.data.camera import IMAGE_HEIGHT, IMAGE_WIDTH
-from edgetraj.data.frames import preprocess_frame
+from edgetraj.data.frames import FramePreprocessor
 from edgetraj.errors import EdgetrajError
 from edgetraj.runtime.model_spec import (
-    FEATURE,
     FEATURES,
     FRAME,
     FRAMES,
@@ -45,9 +44,11 @@ from edgetraj.runtime.model_spec import (
     PREFIX,
     STATE_C,
     STATE_H,
-    TRAJECTORY,
     ModelSpec,
 )
+from edgetraj.runtime.session import BoundSession
+
+RUNTIMES = ("ort", "openvino")  # ONNX Runtime (the core install) or OpenVINO (extra 'bench')
 
 # What an encoder and its temporal head (exported together) must share.
 _SHARED = ("n_past", "horizon", "dt", "image_width", "image_height", "odometry",
@@ -73,12 +74,27 @@ class Predictor:
     (None accepts any 4:3 frame, resized like training's frame cache does).
     `threads` / `spinning` go to `edgetraj.runtime.session.make_session`. Spinning defaults
     to off: on a machine where anything else runs it made the tail ~3x longer (docs/bench.md);
-    pass spinning=True on a dedicated device.
+    pass spinning=True on a dedicated device. `runtime` is "ort" (ONNX Runtime) or
+    "openvino" (OpenVINO's CPU plugin, the `bench` extra; edgetraj.runtime.openvino_session).
+
+    Each model runs on buffers bound once (`self.models`: ORT IO binding or OpenVINO shared
+    tensors, batch 1): a push preprocesses into the model's input buffer, the step model's
+    next state is copied back into its state inputs, and nothing is allocated per frame but
+    the (H, 2) result.
     """
 
     def __init__(self, model, threads: int = 2, spinning: bool | None = None,
-                 source_size: tuple[int, int] | None = (IMAGE_WIDTH, IMAGE_HEIGHT)):
+                 source_size: tuple[int, int] | None = (IMAGE_WIDTH, IMAGE_HEIGHT),
+                 runtime: str = "ort"):
         from edgetraj.runtime.session import make_session
+
+        if runtime not in RUNTIMES:
+            raise EdgetrajError(f"runtime: {runtime!r} is not one of {', '.join(RUNTIMES)}")
+        if runtime == "openvino":
+            from edgetraj.runtime.openvino_session import import_openvino
+
+            import_openvino()  # not installed: one line before anything is loaded
+        self.runtime = runtime
 
         if isinstance(model, (str, os.PathLike)):
             paths = (Path(model),)
@@ -117,7 +133,11 @@ class Predictor:
         self.source_size = None if source_size is None else tuple(int(v) for v in source_size)
         if spinning is None:
             spinning = False
-        self.sessions = [make_session(p, threads=threads, spinning=spinning) for p in paths]
+        # ORT checks every file and its shapes for either runtime (the same one-line errors);
+        # for OpenVINO a light session (1 thread, no graph optimisation), dropped below
+        ort = runtime == "ort"
+        self.sessions = [make_session(p, threads=threads if ort else 1, spinning=spinning,
+                                      optimization="all" if ort else "disable") for p in paths]
         for spec, sess in zip(self.specs, self.sessions, strict=True):
             spec.check_io([i.name for i in sess.get_inputs()],
                           [o.name for o in sess.get_outputs()],
@@ -128,6 +148,18 @@ class Predictor:
                 raise EdgetrajError(f"{paths[0]}: state input shape {shape} is not "
                                     f"(layers, n_past - 1 = {self.n_past - 1}, hidden)")
             self._state_shape = tuple(shape)
+        feeds = [_zero_feed(spec, sess) for spec, sess in zip(self.specs, self.sessions,
+                                                               strict=True)]
+        if ort:
+            self.models = [BoundSession(sess, feed, batch=1)
+                           for sess, feed in zip(self.sessions, feeds, strict=True)]
+        else:
+            from edgetraj.runtime.openvino_session import openvino_request
+
+            self.models = [openvino_request(p, feed, threads)
+                           for p, feed in zip(paths, feeds, strict=True)]
+            self.sessions = []
+        self._preprocess = FramePreprocessor(self.width, self.height)
         self.reset()
 
     @property
@@ -139,39 +171,43 @@ class Predictor:
 
     # -- model I/O ---------------------------------------------------------------------------
 
-    def _step(self, image: np.ndarray, odometry, state: tuple, previous=None) -> tuple:
-        """One step-model run: (trajectory (1, 2H), (state_h, state_c)). `odometry` is the
-        new frame's (1, 2); `previous` the frame before's (1, 2), if any."""
-        feeds = {FRAME: image[None], STATE_H: state[0], STATE_C: state[1]}
+    def _run_step(self, odometry, previous=None) -> np.ndarray:
+        """One step-model run on the frame in its input buffer and the state in its state
+        buffers; the next state is copied back into them (outputs land in buffers of their
+        own, so a failed run leaves the state as it was). `odometry` is the new frame's
+        (1, 2), `previous` the frame before's, if any. Returns the (1, 2H) output buffer."""
+        m = self.models[0]
         if self.uses_odometry:
             if self.spec.step_odometry_frames == 2:
-                odometry = np.concatenate([odometry if previous is None else previous,
-                                           odometry])[None]
-            feeds[ODOMETRY] = odometry
-        y, h, c = self.sessions[0].run(None, feeds)
-        return y, (h, c)
+                m.inputs[ODOMETRY][0, 0] = odometry[0] if previous is None else previous[0]
+                m.inputs[ODOMETRY][0, 1] = odometry[0]
+            else:
+                m.inputs[ODOMETRY][...] = odometry
+        y, h, c = m.run({})[:3]
+        np.copyto(m.inputs[STATE_H], h)
+        np.copyto(m.inputs[STATE_C], c)
+        return y
 
-    def _zero_state(self) -> tuple:
-        z = np.zeros(self._state_shape, np.float32)
-        return z, z
-
-    def _run_trajectory(self, sess, name: str, x: np.ndarray, odometry) -> np.ndarray:
-        feeds = {name: x}
+    def _trajectory(self, m, name: str, rows, odometry_rows) -> np.ndarray:
+        """A window or temporal model on the n rows (frames or features) and their odometry."""
+        np.stack(rows, out=m.inputs[name][0])
         if self.uses_odometry:
-            feeds[ODOMETRY] = odometry
-        y = sess.run([TRAJECTORY], feeds)[0]
-        return np.asarray(y, dtype=np.float32).reshape(len(x), self.horizon, 2)
+            np.stack(odometry_rows, out=m.inputs[ODOMETRY][0])
+        return m.run({})[0].reshape(self.horizon, 2).copy()
 
-    def _encode(self, images: np.ndarray) -> np.ndarray:
-        enc = self.sessions[0]
-        if isinstance(enc.get_inputs()[0].shape[0], int) and len(images) > 1:  # fixed batch
-            return np.concatenate([self._encode(im[None]) for im in images])
-        return np.asarray(enc.run([FEATURE], {FRAME: images})[0], np.float32)
+    def _encode(self, image: np.ndarray | None = None) -> np.ndarray:
+        """The encoder's (F,) feature of `image` (None: of the frame already in its input)."""
+        m = self.models[0]
+        if image is not None:
+            np.copyto(m.inputs[FRAME][0], image)
+        return m.run({})[0][0].copy()
 
     # -- input checks ------------------------------------------------------------------------
 
-    def preprocess(self, frame_bgr: np.ndarray, where: str = "frame") -> np.ndarray:
-        """A raw camera frame (BGR uint8, source_size) -> the model's RGB input (h, w, 3)."""
+    def preprocess(self, frame_bgr: np.ndarray, where: str = "frame",
+                   out: np.ndarray | None = None) -> np.ndarray:
+        """A raw camera frame (BGR uint8, source_size) -> the model's RGB input (h, w, 3),
+        into `out` if given; the bytes of `edgetraj.data.frames.preprocess_frame`."""
         if not isinstance(frame_bgr, np.ndarray):
             raise EdgetrajError(f"{where}: expected a numpy image array, got "
                                 f"{type(frame_bgr).__name__}")
@@ -182,7 +218,7 @@ class Predictor:
             w, h = self.source_size
             raise EdgetrajError(f"{where}: frame is {frame_bgr.shape[1]}x{frame_bgr.shape[0]}, "
                                 f"the camera's frames are {w}x{h}")
-        return preprocess_frame(frame_bgr, self.width, self.height, where)
+        return self._preprocess(frame_bgr, where, out)
 
     def _odometry(self, odometry, n: int, where: str) -> np.ndarray | None:
         if not self.uses_odometry:
@@ -223,17 +259,24 @@ class Predictor:
             self._check_times(timestamps, "frame")
         images = np.stack([self.preprocess(f, f"frame {i}") for i, f in enumerate(frames_bgr)])
         odo = self._odometry(odometry, self.n_past, "odometry")
-        odo = None if odo is None else odo[None]
         if self.kind == "window":
-            return self._run_trajectory(self.sessions[0], FRAMES, images[None], odo)[0]
-        if self.kind == "step":  # n steps from a zero state: the stream's state is untouched
-            state = self._zero_state()
-            for k in range(self.n_past):
-                y, state = self._step(images[k], None if odo is None else odo[:, k], state,
-                                      None if odo is None or k == 0 else odo[:, k - 1])
-            return np.asarray(y, np.float32).reshape(self.horizon, 2)
-        feats = self._encode(images)  # the encoder's batch axis takes the n frames at once
-        return self._run_trajectory(self.sessions[1], FEATURES, feats[None], odo)[0]
+            return self._trajectory(self.models[0], FRAMES, images, odo)
+        if self.kind == "step":  # n steps from a zero state: the stream's state is put back
+            m = self.models[0]
+            stream = [m.inputs[STATE_H].copy(), m.inputs[STATE_C].copy()]
+            try:
+                m.inputs[STATE_H][...] = 0
+                m.inputs[STATE_C][...] = 0
+                for k in range(self.n_past):
+                    np.copyto(m.inputs[FRAME][0], images[k])
+                    y = self._run_step(None if odo is None else odo[k:k + 1],
+                                       None if odo is None or k == 0 else odo[k - 1:k])
+                return y.reshape(self.horizon, 2).copy()
+            finally:
+                np.copyto(m.inputs[STATE_H], stream[0])
+                np.copyto(m.inputs[STATE_C], stream[1])
+        feats = [self._encode(im) for im in images]
+        return self._trajectory(self.models[1], FEATURES, feats, odo)
 
     def reset(self) -> None:
         """Forget the stream (a new drive, or a gap the model must not bridge)."""
@@ -244,7 +287,8 @@ class Predictor:
         self._timed: bool | None = None
         self._pushed = 0
         if self.kind == "step":  # any start state works: runs begun before the stream are
-            self._state = self._zero_state()  # never output (None until n frames are in)
+            self.models[0].inputs[STATE_H][...] = 0  # never output (None until n frames
+            self.models[0].inputs[STATE_C][...] = 0  # are in)
 
     def push(self, frame_bgr: np.ndarray, timestamp: float | None = None,
              odometry=None, source: str | None = None) -> np.ndarray | None:
@@ -265,7 +309,10 @@ class Predictor:
                 raise EdgetrajError(f"{where}: timestamp {t!r} is not after the previous frame's "
                                     f"{self._last_t!r} (frame out of order; reset() for a new "
                                     "stream)")
-        image = self.preprocess(frame_bgr, where)
+        # the step model and the encoder read the frame from their input buffer; the window
+        # model's frames stay in the cache, so each gets an array of its own
+        into = None if self.kind == "window" else self.models[0].inputs[FRAME][0]
+        image = self.preprocess(frame_bgr, where, into)
         odo = self._odometry(None if odometry is None else [odometry], 1, where)
         # Everything is checked: only now does the stream change.
         self._timed = timestamp is not None
@@ -273,20 +320,30 @@ class Predictor:
             self._last_t = float(timestamp)
         self._pushed += 1
         if self.kind == "step":
-            y, self._state = self._step(image, odo, self._state, self._prev_odo)
+            y = self._run_step(odo, self._prev_odo)
             self._prev_odo = odo
             if self._pushed < self.n_past:
                 return None
-            return np.asarray(y, np.float32).reshape(self.horizon, 2)
-        if self.kind == "window":
-            self._cache.append(image)
-        else:
-            self._cache.append(self._encode(image[None])[0])
+            return y.reshape(self.horizon, 2).copy()
+        self._cache.append(image if self.kind == "window" else self._encode())
         if odo is not None:
             self._odo.append(odo[0])
         if len(self._cache) < self.n_past:
             return None
-        x = np.stack(self._cache)[None]
-        odo_w = np.stack(self._odo)[None] if self.uses_odometry else None
         name = FRAMES if self.kind == "window" else FEATURES
-        return self._run_trajectory(self.sessions[-1], name, x, odo_w)[0]
+        return self._trajectory(self.models[-1], name, self._cache, self._odo)
+
+
+def _zero_feed(spec: ModelSpec, sess) -> dict[str, np.ndarray]:
+    """A zero array per graph input at batch 1 (sizes the graph leaves open from the spec):
+    the buffers a model is bound to."""
+    feed = {}
+    for inp in sess.get_inputs():
+        want = spec.input_shapes.get(inp.name, ())
+        shape = [d if isinstance(d, int) and d > 0 else 1 if k == 0 else
+                 want[k] if k < len(want) else None for k, d in enumerate(inp.shape)]
+        if not all(isinstance(d, int) and d > 0 for d in shape):
+            raise EdgetrajError(f"{spec.source}: input '{inp.name}' has shape {inp.shape}, "
+                                "which neither the graph nor the metadata fixes")
+        feed[inp.name] = np.zeros(shape, np.uint8 if inp.type == "tensor(uint8)" else np.float32)
+    return feed

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
+
 from edgetraj.errors import EdgetrajError, first_line
 
 OPTIMIZATION_LEVELS = ("disable", "basic", "extended", "layout", "all")
@@ -89,3 +91,37 @@ def describe_options(threads: int = 2, spinning: bool = True, optimization: str 
             "graph_optimization": optimization, "allow_spinning": bool(spinning),
             "force_spinning_stop": bool(spinning),
             "providers": ["CPUExecutionProvider"]}
+
+
+class BoundSession:
+    """ORT's IO binding on preallocated buffers: each input bound once to a numpy buffer
+    that new data is copied into (as a camera driver would write into it), each output to a
+    preallocated array where its shape is known, so a run allocates nothing. `run(feed)`
+    returns the outputs in graph order (the bound arrays: copy what you keep). The bench's
+    ORT step runner and the Predictor run through it (docs/bench.md, "ORT at its best")."""
+
+    def __init__(self, sess, first_feed: dict[str, np.ndarray], batch: int):
+        self.sess, self.binding = sess, sess.io_binding()
+        self.inputs = {k: np.zeros_like(v) for k, v in first_feed.items()}
+        for k, buf in self.inputs.items():
+            self.binding.bind_cpu_input(k, buf)
+        self.outputs: dict[str, np.ndarray | None] = {}
+        for out in sess.get_outputs():
+            shape = [batch if k == 0 and not isinstance(d, int) else d
+                     for k, d in enumerate(out.shape)]
+            if out.type == "tensor(float)" and all(isinstance(d, int) and d > 0 for d in shape):
+                arr = np.zeros(shape, np.float32)
+                self.binding.bind_output(out.name, "cpu", 0, np.float32, arr.shape,
+                                         arr.ctypes.data)
+                self.outputs[out.name] = arr
+            else:  # shape unknown before the run: ORT allocates it
+                self.binding.bind_output(out.name, "cpu")
+                self.outputs[out.name] = None
+
+    def run(self, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
+        for k, v in feed.items():
+            np.copyto(self.inputs[k], v)
+        self.sess.run_with_iobinding(self.binding)
+        if all(v is not None for v in self.outputs.values()):
+            return list(self.outputs.values())
+        return self.binding.copy_outputs_to_cpu()
