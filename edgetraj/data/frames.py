@@ -6,12 +6,11 @@ trained on. One rule for the camera's frames everywhere (train, export, predict)
 size is accepted and resized here (`check_frame_size`), and all frames of one recording
 must share one size (`decode_frame` callers compare against the first). Resizing averages
 (a plain 6x subsample would alias thin lane markings away): halvings by area while the frame
-is at least twice the target (bilinear at exactly 2x: the same bytes, faster), then one
-bilinear step of less than 2x, where every source pixel still contributes. That is
-OpenCV's fast path: 800x600 -> 128x96 costs about a seventh of a direct INTER_AREA at the
-non-integer factor 6.25, and differs from it by 0.06 grey levels on average
-(docs/results.md, "Preprocessing"). `FramePreprocessor` is the same function for a stream,
-into buffers it keeps (the deployed Predictor).
+is at least twice the target, then one bilinear step of less than 2x, where every source
+pixel still contributes. That is OpenCV's fast path: 800x600 -> 128x96 costs about a seventh
+of a direct INTER_AREA at the non-integer factor 6.25, and differs from it by 0.06 grey
+levels on average (docs/results.md, "Preprocessing"). `FramePreprocessor` is the same
+function for a stream, into buffers it keeps (the deployed Predictor).
 
 A recording's frames are decoded once into the frame store (edgetraj.data.frame_store: one
 memory-mapped .npy per recording and size, keyed by the table, the images' sizes and mtimes,
@@ -35,16 +34,14 @@ def preprocess_frame(bgr: np.ndarray, width: int, height: int, source: str = "fr
 
 def resize_steps(src_width: int, src_height: int, width: int, height: int) -> list[tuple]:
     """The resizes `preprocess_frame` makes: ((width, height), OpenCV interpolation) each.
-    An exact halving uses bilinear sampling: at 2x it averages the same 2x2 block with the
-    same rounding ((sum + 2) >> 2) as INTER_AREA, bit-exactly (tests/test_runtime.py checks
-    every pair of pixel values), and 1.4x faster; an odd size halves by area as before."""
+    (INTER_LINEAR_EXACT gives the same bytes at exactly 2x, but measured no faster on a cold
+    800x600 frame, whose reading is the cost: docs/bench.md, issue 23.)"""
     import cv2
 
     steps, w, h = [], src_width, src_height
     while w >= 2 * width and h >= 2 * height:
-        exact = w % 2 == 0 and h % 2 == 0
         w, h = w // 2, h // 2
-        steps.append(((w, h), cv2.INTER_LINEAR_EXACT if exact else cv2.INTER_AREA))
+        steps.append(((w, h), cv2.INTER_AREA))
     if (w, h) != (width, height):
         steps.append(((width, height), cv2.INTER_LINEAR))
     return steps
@@ -53,8 +50,7 @@ def resize_steps(src_width: int, src_height: int, width: int, height: int) -> li
 class FramePreprocessor:
     """`preprocess_frame` for a stream of frames: the same steps into buffers allocated on
     the first frame of a size, and the RGB result into `out` if given (the Predictor passes
-    its model input buffer), so a frame allocates nothing: 0.74x the time of allocating
-    ones on 800x600 (docs/bench.md, issue 23)."""
+    its model input buffer), so a frame allocates nothing (the Predictor's push)."""
 
     def __init__(self, width: int, height: int):
         self.width, self.height = width, height
