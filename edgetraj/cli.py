@@ -172,11 +172,15 @@ def inspect(data, quick, as_json):
 @click.option("--io-binding", type=click.Choice(["auto", "on", "off"]), default="auto",
               show_default=True,
               help="ORT IO binding (auto: on for step models, where it measured faster).")
+@click.option("--runtime", type=click.Choice(["ort", "openvino"]), default="ort",
+              show_default=True,
+              help="Time --model (and --e2e's Predictor) on ONNX Runtime or OpenVINO "
+                   "(extra 'bench').")
 @_json_option
 @click.option("--markdown", is_flag=True, help="Print a markdown table.")
 @_quiet_option
 def bench(models, streaming, torch_run, openvino, data, threads, warmup, runs, batch, spinning,
-          e2e, litert, openvino_hint, io_binding, as_json, markdown, quiet):
+          e2e, litert, openvino_hint, io_binding, runtime, as_json, markdown, quiet):
     """Latency of ONNX models on pinned cores, interleaved run by run, side by side."""
     from edgetraj.bench.harness import format_markdown, format_table, run_bench
 
@@ -202,7 +206,7 @@ def bench(models, streaming, torch_run, openvino, data, threads, warmup, runs, b
                   streaming=[tuple(p) for p in streaming], extra=extra, data=data,
                   progress=not quiet and (warmup + runs) * n >= 2000,
                   openvino=list(openvino), spinning=on_off[spinning], e2e=list(e2e),
-                  openvino_hint=openvino_hint, io_binding=on_off[io_binding])
+                  openvino_hint=openvino_hint, io_binding=on_off[io_binding], runtime=runtime)
     _print_result(r, as_json, format_markdown if markdown else format_table)
 
 
@@ -324,10 +328,13 @@ def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
 @click.option("--every", type=int, default=10, show_default=True,
               help="Write a PNG of every N-th predicted frame (0: none).")
 @click.option("--threads", type=int, default=2, show_default=True,
-              help="ONNX Runtime intra-op threads.")
+              help="Inference threads (ORT intra-op, or OpenVINO's).")
+@click.option("--runtime", type=click.Choice(["ort", "openvino"]), default="ort",
+              show_default=True, help="ONNX Runtime, or OpenVINO (extra 'bench').")
 @_overwrite_option
 @_json_option
-def predict(model, streaming, data, out, video, video_fps, every, threads, overwrite, as_json):
+def predict(model, streaming, data, out, video, video_fps, every, threads, runtime, overwrite,
+            as_json):
     """Predict the ego's future path on every frame of a recording (torch-free runtime)."""
     from edgetraj.runtime.predict import format_result, predict_recording
 
@@ -342,7 +349,7 @@ def predict(model, streaming, data, out, video, video_fps, every, threads, overw
 
     r = predict_recording(model or tuple(streaming), data, out, video=video, every=every,
                           threads=threads, fps=video_fps, overwrite=overwrite,
-                          progress=progress)
+                          progress=progress, runtime=runtime)
     _print_result(r, as_json, format_result)
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from edgetraj.bench.inputs import InputPool
 from edgetraj.bench.timing import Runner
+from edgetraj.runtime.openvino_session import OPENVINO_SETTLE_S
 
 E2E_GOAL_RATIO = 1.3  # push p50 / model-alone p50 (issue 23)
 
@@ -26,15 +27,16 @@ def _model_name(model) -> str:
     return " + ".join(Path(p).name for p in model)
 
 
-def e2e_runner(model, threads: int, pool: InputPool, spinning: bool) -> Runner:
+def e2e_runner(model, threads: int, pool: InputPool, spinning: bool,
+               runtime: str = "ort") -> Runner:
     """`Predictor(model).push(frame_bgr, t)` on the camera's frames, one push per step.
     `model` is what the Predictor takes: a window or step file, or an (encoder, temporal)
-    pair. The Predictor is primed with n_past frames first, so every timed push runs the
+    pair; `runtime` the Predictor's (ort or openvino). The Predictor is primed with n_past frames first, so every timed push runs the
     model (a window predictor runs nothing until its window is full)."""
     from edgetraj.runtime.predictor import Predictor
     from edgetraj.runtime.session import describe_options
 
-    predictor = Predictor(model, threads=threads, spinning=spinning)
+    predictor = Predictor(model, threads=threads, spinning=spinning, runtime=runtime)
     width, height = predictor.source_size
     frames = pool.camera_frames(height, width)
     odometry = pool.floats((2,), 900)  # [speed, yaw rate] per push, for models that use it
@@ -47,13 +49,18 @@ def e2e_runner(model, threads: int, pool: InputPool, spinning: bool) -> Runner:
     for i in range(predictor.n_past):
         push(i % pool.size)
     paths = [str(p) for p in predictor.paths]
-    return Runner(f"e2e push {_model_name(model)}", "e2e", push, {
+    engine = "openvino" if runtime == "openvino" else "onnxruntime"
+    return Runner(f"e2e push {_model_name(model)}" + (" (openvino)" if runtime == "openvino"
+                                                      else ""), "e2e", push, {
         "path": paths[0] if len(paths) == 1 else paths, "model_kind": predictor.kind,
-        "runtime": "onnxruntime (Predictor.push)", "precision": predictor.precision,
+        "runtime": f"{engine} (Predictor.push)", "precision": predictor.precision,
         "camera_frame_shape": [height, width, 3],
         "model_input_shape": [predictor.height, predictor.width, 3],
         "what": "Predictor.push(frame_bgr, t): checks, preprocess_frame, model run, state",
-        "session": describe_options(threads, spinning)}, handle=predictor)
+        "session": describe_options(threads, spinning) if runtime == "ort" else
+        {"openvino_hint": predictor.models[0].hint,
+         "hint_choice": predictor.models[0].hint_choice}}, handle=predictor,
+        settle_s=OPENVINO_SETTLE_S if runtime == "openvino" else 0.0)
 
 
 def preprocess_runner(width: int, height: int, camera: tuple[int, int],

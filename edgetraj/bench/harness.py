@@ -42,6 +42,8 @@ from edgetraj.bench.stats import latency_stats, per_round_ratio_median
 from edgetraj.bench.summary import e2e_summary, fastest_runtimes
 from edgetraj.bench.timing import Runner, interleave
 from edgetraj.errors import EdgetrajError
+from edgetraj.runtime.openvino_session import import_openvino
+from edgetraj.runtime.predictor import RUNTIMES
 
 # run_bench's callers format its result and write `extra` factories (pool -> Runner)
 __all__ = ["InputPool", "Runner", "format_markdown", "format_table", "run_bench"]
@@ -64,7 +66,8 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
               runs: int = 500, batch: int = 1, streaming=None, extra=(), data=None,
               progress: bool = False, openvino: Sequence[str | os.PathLike] = (),
               spinning: bool | None = None, e2e: Sequence = (),
-              openvino_hint: str = "auto", io_binding: bool | None = None) -> dict:
+              openvino_hint: str = "auto", io_binding: bool | None = None,
+              runtime: str = "ort") -> dict:
     """Benchmark window and step models (and optionally streaming pairs, OpenVINO on ONNX
     files, the Predictor end to end, and `extra` runner factories, each
     `f(threads, batch, pool) -> Runner`: the torch eager model is one,
@@ -80,6 +83,9 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
     LATENCY and none), "latency" or "none" (bench/ov_runner.py); `io_binding` runs the ORT
     window and step models through IO binding (True) or `sess.run` (False); None: the
     faster for each kind, runners.ORT_IO_BINDING (IO binding for step models only).
+    `runtime` "openvino" times `models` on OpenVINO instead of ORT (its numbers first, the
+    reference) and the e2e pushes through `Predictor(..., runtime="openvino")` beside the
+    model alone on OpenVINO; OpenVINO missing is then an error, not a skip.
     Returns a JSON-ready dict (see docs/bench.md for the keys).
     """
     for name, v, lo in (("--warmup", warmup, 0), ("--runs", runs, 1), ("--batch", batch, 1)):
@@ -88,6 +94,11 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
     if openvino_hint not in HINTS:
         raise EdgetrajError(f"--openvino-hint {openvino_hint}: one of {', '.join(HINTS)}")
     models, openvino = [os.fspath(m) for m in models], [os.fspath(m) for m in openvino]
+    if runtime not in RUNTIMES:
+        raise EdgetrajError(f"--runtime {runtime}: one of {', '.join(RUNTIMES)}")
+    if runtime == "openvino":
+        import_openvino()  # asked for by name: one line if it is not installed
+        models, openvino = [], list(dict.fromkeys(models + openvino))
     pairs = _streaming_pairs(streaming)
     e2e = [os.fspath(m) if isinstance(m, (str, os.PathLike)) else tuple(m) for m in e2e]
     if not (models or pairs or extra or openvino or e2e):
@@ -102,7 +113,7 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
            "io_binding": io_binding}
     try:
         runners, skipped = _make_runners(models, openvino, pairs, extra, ort, openvino_hint)
-        triples = _add_e2e_runners(runners, e2e, ort)
+        triples = _add_e2e_runners(runners, e2e, ort, runtime, openvino_hint)
         _unique_names(runners)
         pinned = threads_on(cores)  # after the runtimes made their pools: all on our cores?
         times, memory = interleave(runners, warmup, runs, pool.size, progress)
@@ -123,7 +134,7 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
                      "order": "interleaved round by round: " + " ".join(r.name for r in runners),
                      "inputs": inputs, "ort_spinning": bool(spinning),
                      "ort_io_binding": ORT_IO_BINDING if io_binding is None else io_binding,
-                     "openvino_hint": openvino_hint,
+                     "openvino_hint": openvino_hint, "runtime": runtime,
                      "gc": "paused while timing, collected between chunks"},
         "memory": memory,
         "environment": {**environment(cores, threads), **pinned},
@@ -151,30 +162,37 @@ def _make_runners(models, openvino, pairs, extra, ort: dict,
     return runners, skipped
 
 
-def _add_e2e_runners(runners: list[Runner], e2e: list, ort: dict) -> list[tuple[int, int, int]]:
-    """Append, for each e2e model, the model alone (unless already timed as a window or
-    step model), its Predictor push and preprocess_frame on the same frames (one per input
-    size); return (push, model, preprocess) runner indices."""
+def _add_e2e_runners(runners: list[Runner], e2e: list, ort: dict, runtime: str = "ort",
+                     openvino_hint: str = "auto") -> list[tuple[int, int, int]]:
+    """Append, for each e2e model, the model alone on `runtime` (unless already timed so),
+    its Predictor push on that runtime and preprocess_frame on the same frames (one per
+    input size); return (push, model, preprocess) runner indices."""
     threads, batch, pool, spinning = (ort[k] for k in ("threads", "batch", "pool", "spinning"))
     if e2e and batch != 1:
         raise EdgetrajError(f"--e2e: the Predictor pushes one frame at a time; use --batch 1 "
                             f"(got {batch})")
-    alone = {r.info["path"]: j for j, r in enumerate(runners)
-             if r.kind in ("onnxruntime", "step")}
+    kinds = ("openvino",) if runtime == "openvino" else ("onnxruntime", "step")
+    alone = {r.info["path"]: j for j, r in enumerate(runners) if r.kind in kinds}
     preprocess: dict[tuple, int] = {}
     triples = []
     for model in e2e:
         if isinstance(model, str) and model in alone:
             model_j = alone[model]
         else:
-            if isinstance(model, str):
+            if runtime == "openvino":
+                if not isinstance(model, str):
+                    raise EdgetrajError(f"--e2e {' '.join(model)}: with --runtime openvino, "
+                                        "time a window or step model (OpenVINO has no "
+                                        "streaming-pair runner)")
+                runners.append(openvino_runner(model, threads, batch, pool, openvino_hint))
+            elif isinstance(model, str):
                 runners.append(window_runner(model, threads, batch, pool, spinning,
                                              ort["io_binding"]))
             else:
                 runners.append(streaming_runner(*_streaming_pairs([model])[0], threads, batch,
                                                 pool, spinning))
             model_j = len(runners) - 1
-        push = e2e_runner(model, threads, pool, spinning)
+        push = e2e_runner(model, threads, pool, spinning, runtime)
         runners.append(push)
         push_j = len(runners) - 1
         pred = push.handle

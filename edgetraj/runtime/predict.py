@@ -96,11 +96,11 @@ def decoded_frames(rec: Recording, ahead: int = PREFETCH_FRAMES) -> Iterator[np.
 def predict_recording(model, data, out, video: bool = False, every: int = 10,
                       threads: int = 2, fps: float | None = None, overwrite: bool = False,
                       progress: Callable[[int, int], None] | None = None,
-                      prefetch: int = PREFETCH_FRAMES) -> dict:
+                      prefetch: int = PREFETCH_FRAMES, runtime: str = "ort") -> dict:
     """Predict every frame of recording `data` with `model` (a window model path or an
     (encoder, temporal) pair) into folder `out`; returns the summary (also in the JSON).
     `progress(done, total)` is called after each frame; `prefetch` frames are decoded ahead
-    on a second thread (0: none)."""
+    on a second thread (0: none); `runtime` is the Predictor's (ort or openvino)."""
     from edgetraj.atomic import atomic_directory
 
     if every < 0:
@@ -108,7 +108,7 @@ def predict_recording(model, data, out, video: bool = False, every: int = 10,
     if fps is not None and not fps > 0:
         raise EdgetrajError(f"--fps: must be > 0, got {fps}")
     rec = load_recording(data)
-    job = _Job.open(model, rec, threads)
+    job = _Job.open(model, rec, threads, runtime)
     if fps is None:  # real time: one video frame per recorded frame at its median spacing
         fps = 1.0 / float(np.median(np.diff(rec.t))) if len(rec) > 1 else 1.0
     rows: list[dict] = []
@@ -141,7 +141,7 @@ class _Job:
         self.label = f"{name} ({p.precision}, {p.kind})"
 
     @classmethod
-    def open(cls, model, rec: Recording, threads: int) -> _Job:
+    def open(cls, model, rec: Recording, threads: int, runtime: str = "ort") -> _Job:
         """Every check that can fail before a frame is decoded, each one line."""
         from edgetraj.data.camera import recording_camera_ahead_m
         from edgetraj.runtime.predictor import Predictor
@@ -152,7 +152,7 @@ class _Job:
                                 "found" + (f" ({len(missing)} of {len(rec)} images missing)"
                                            if len(missing) > 1 else ""))
         # any 4:3 frame, resized as in training (edgetraj.data.frames: one rule everywhere)
-        p = Predictor(model, threads=threads, source_size=None)
+        p = Predictor(model, threads=threads, source_size=None, runtime=runtime)
         ahead_m = recording_camera_ahead_m(rec.root)  # where the camera was, for the drawings
         # the model's camera (a streaming pair: the encoder's, which sees the frames; 0 for
         # files exported before the key existed)
@@ -249,6 +249,7 @@ def _write_results(tmp: Path, job: _Job, rows: list[dict], out, fps: float, vide
                       np.array([r["truth"] for r in known]).reshape(-1, p.horizon, 2))
     result = {
         "model": _describe(job.model), "kind": p.kind, "precision": p.precision,
+        "runtime": p.runtime,
         "recording": str(job.rec.table_path), "frames": len(job.rec), "predicted": len(rows),
         "with_truth": len(known), "n_past": p.n_past, "horizon": p.horizon, "dt": p.dt,
         "offsets_s": p.offsets_s.tolist(),
