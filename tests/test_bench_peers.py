@@ -82,7 +82,7 @@ def sensitive_models(tmp_path_factory) -> dict[str, Path]:
 
 
 class CountingSession:
-    """Delegates to an ORT session and counts its runs."""
+    """Delegates to a Predictor's bound model (or an ORT session) and counts its runs."""
 
     def __init__(self, sess):
         self.sess, self.runs = sess, 0
@@ -132,8 +132,8 @@ def test_every_push_runs_the_model_once_on_camera_frames(models, kind):
     pool = InputPool(1)
     runner = e2e_runner(models[f"{kind}.int8"], 1, pool, spinning=False)
     predictor = runner.handle
-    counting = CountingSession(predictor.sessions[0])
-    predictor.sessions[0] = counting
+    counting = CountingSession(predictor.models[0])
+    predictor.models[0] = counting
     for i in range(5):
         y = runner.step(i)
         assert y is not None and y.shape == (predictor.horizon, 2)
@@ -249,6 +249,117 @@ def test_openvino_outputs_equal_ort_for_the_exported_models(models, name, atol):
                                                                           pool, False)),
                                atol=atol, rtol=1e-3)
     assert ov.info["model_kind"] == ("step" if name.startswith("step") else "window")
+
+
+@needs_openvino
+@pytest.mark.parametrize("name", ["model.fp32", "model.int8", "step.fp32", "step.int8"])
+def test_predictor_on_openvino_gives_ort_outputs_over_a_stream(models, name):
+    """Predictor(..., runtime="openvino") pushes give the ORT Predictor's trajectories within
+    export's parity tolerance (FP32; INT8 within the few cm its int8 kernels differ by, as
+    bench's runner above), push after push: the step model's state is fed back on OpenVINO
+    too (a state left at zero would give each push the first windows' output). Static
+    shapes at batch 1, the hint chosen and recorded; predict_window agrees as well."""
+    from edgetraj.export.pipeline import PARITY_TOLERANCE_M
+    from edgetraj.runtime.predictor import Predictor
+
+    atol = PARITY_TOLERANCE_M if name.endswith("fp32") else 0.05
+    ort_p, ov_p = Predictor(models[name]), Predictor(models[name], runtime="openvino")
+    assert (ort_p.runtime, ov_p.runtime, ov_p.sessions) == ("ort", "openvino", [])
+    req = ov_p.models[0]
+    assert all(i.get_partial_shape().is_static for i in req.compiled.inputs)
+    assert req.hint in ("latency", "none") and req.hint_choice
+    frames = [InputPool(1).camera_frames(600, 800)[i % 8] for i in range(9)]
+    a = [ort_p.push(f, 0.5 * i) for i, f in enumerate(frames)]
+    b = [ov_p.push(f, 0.5 * i) for i, f in enumerate(frames)]
+    assert [x is None for x in a] == [x is None for x in b]
+    a, b = np.array([x for x in a if x is not None]), np.array([x for x in b if x is not None])
+    np.testing.assert_allclose(b, a, atol=atol, rtol=0)
+    np.testing.assert_allclose(ov_p.predict_window(frames[:3]), ort_p.predict_window(frames[:3]),
+                               atol=atol, rtol=0)
+    assert len(a) == 7
+
+
+def _spec_model(nodes, inputs, outputs, path: Path, kind: str) -> Path:
+    """A hand-built graph with the full edgetraj metadata, so the Predictor loads it."""
+    import onnx
+    from onnx import helper
+
+    from edgetraj.runtime.model_spec import ModelSpec
+
+    config = {"data": {"n_past": 4, "horizon": 2, "dt": 0.5, "image_width": 64,
+                       "image_height": 48},
+              "model": {"odometry": False, "lstm_layers": 1, "lstm_hidden": 4}}
+    m = helper.make_model(helper.make_graph(nodes, kind, inputs, outputs),
+                          opset_imports=[helper.make_opsetid("", 17)])
+    ModelSpec.for_export(config, kind, "fp32", None if kind == "window" else 4, "test",
+                         [0.0] * 3, [1.0] * 3).write_to(m)
+    onnx.checker.check_model(m)
+    onnx.save(m, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def sensitive_predictor_models(tmp_path_factory) -> dict[str, Path]:
+    """Window and step graphs (n_past 4, horizon 2) whose trajectory moves with every frame
+    and, for the step model, with the state fed back: 0.5 h + mean pixel, c + h."""
+    from onnx import TensorProto, helper
+
+    d = tmp_path_factory.mktemp("sensitive-predictor")
+    u8, f32 = TensorProto.UINT8, TensorProto.FLOAT
+    window = _spec_model(
+        [helper.make_node("Cast", ["frames"], ["f"], to=f32),
+         helper.make_node("ReduceMean", ["f"], ["trajectory"], axes=[2, 3, 4], keepdims=0)],
+        [helper.make_tensor_value_info("frames", u8, ["batch", 4, 48, 64, 3])],
+        [helper.make_tensor_value_info("trajectory", f32, ["batch", 4])], d / "w.onnx", "window")
+    consts = [helper.make_node("Constant", [], ["half"],
+                               value=helper.make_tensor("half", f32, [], [0.5])),
+              helper.make_node("Constant", [], ["shape"],
+                               value=helper.make_tensor("shape", TensorProto.INT64, [2], [1, 4]))]
+    step = _spec_model(
+        consts + [helper.make_node("Cast", ["frame"], ["f"], to=f32),
+                  helper.make_node("ReduceMean", ["f"], ["pixel"], axes=[1, 2, 3], keepdims=0),
+                  helper.make_node("Mul", ["state_h", "half"], ["h_half"]),
+                  helper.make_node("Add", ["h_half", "pixel"], ["state_h_out"]),
+                  helper.make_node("Add", ["state_c", "state_h_out"], ["state_c_out"]),
+                  helper.make_node("ReduceMean", ["state_c_out"], ["m"], axes=[0, 1]),
+                  helper.make_node("Reshape", ["m", "shape"], ["trajectory"])],
+        [helper.make_tensor_value_info("frame", u8, [1, 48, 64, 3]),
+         helper.make_tensor_value_info("state_h", f32, [1, 3, 4]),
+         helper.make_tensor_value_info("state_c", f32, [1, 3, 4])],
+        [helper.make_tensor_value_info("trajectory", f32, [1, 4]),
+         helper.make_tensor_value_info("state_h_out", f32, [1, 3, 4]),
+         helper.make_tensor_value_info("state_c_out", f32, [1, 3, 4])], d / "s.onnx", "step")
+    return {"window": window, "step": step}
+
+
+@needs_openvino
+@pytest.mark.parametrize("name", ["window", "step"])
+def test_predictor_on_openvino_feeds_each_frame_and_the_state_back(sensitive_predictor_models,
+                                                                  name):
+    """On graphs whose output moves with each frame and with the state, the OpenVINO
+    Predictor's pushes equal the ORT Predictor's: each push sees its own frame, the step
+    model's state is fed back (left at zero, the outputs would part at the second push)."""
+    from edgetraj.runtime.predictor import Predictor
+
+    path = sensitive_predictor_models[name]
+    ort_p, ov_p = Predictor(path), Predictor(path, runtime="openvino")
+    noise = InputPool(1).camera_frames(600, 800)
+    frames = [noise[i] // 4 + np.uint8(25 * i) for i in range(8)]  # means 32 + 25 i
+    a = np.array([ort_p.push(f) for f in frames][3:])
+    b = np.array([ov_p.push(f) for f in frames][3:])
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-4)
+    assert np.ptp(a, axis=0).min() > 0.5  # the comparison means something
+
+
+@needs_openvino
+def test_bench_runtime_openvino_times_the_predictor_on_openvino(models):
+    r = run_bench([models["step.int8"]], e2e=[models["step.int8"]], threads=1,
+                  runtime="openvino", **FAST)
+    assert [m["kind"] for m in r["models"]] == ["openvino", "e2e", "preprocess"]
+    push = r["models"][1]
+    assert push["runtime"] == "openvino (Predictor.push)" and push["name"].endswith("(openvino)")
+    assert r["e2e"][0]["model"] == r["models"][0]["name"] and r["settings"]["runtime"] == "openvino"
+    assert r["fastest_runtime"][str(models["step.int8"])]["runtime"] == "openvino"
 
 
 @needs_openvino

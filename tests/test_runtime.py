@@ -504,3 +504,105 @@ def test_runtime_modules_do_not_import_torch(tmp_path):
     """
     r = run_without_torch(code, tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+# --------------------------------------------------------------------------- issue 23/24
+
+
+def _reference_preprocess(bgr, width, height):
+    """The definition training's frames were made with (area halvings, one bilinear step,
+    BGR -> RGB), written out here so a change to the shared code cannot pass unnoticed."""
+    import cv2
+
+    while bgr.shape[1] >= 2 * width and bgr.shape[0] >= 2 * height:
+        bgr = cv2.resize(bgr, (bgr.shape[1] // 2, bgr.shape[0] // 2),
+                         interpolation=cv2.INTER_AREA)
+    if bgr.shape[:2] != (height, width):
+        bgr = cv2.resize(bgr, (width, height), interpolation=cv2.INTER_LINEAR)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+@pytest.mark.parametrize("size", [(800, 600), (640, 480), (1000, 750), (804, 603), (128, 96)])
+def test_frame_preprocessor_gives_preprocess_frames_bytes_into_its_buffers(size):
+    from edgetraj.data.frames import FramePreprocessor
+
+    pre = FramePreprocessor(128, 96)
+    out = np.zeros((96, 128, 3), np.uint8)
+    for k, frame in enumerate(random_frames(3, seed=7, size=size[::-1])):
+        want = _reference_preprocess(frame, 128, 96)
+        np.testing.assert_array_equal(preprocess_frame(frame, 128, 96), want)
+        got = pre(frame, out=out) if k % 2 else pre(frame)
+        np.testing.assert_array_equal(got, want)
+        if k % 2:
+            assert got is out  # written in place, not into a new array
+    with pytest.raises(EdgetrajError, match="not 4:3"):
+        pre(np.zeros((100, 100, 3), np.uint8), "cam 3")
+
+
+def test_step_push_on_bound_buffers_equals_plain_session_runs(exported_dir):
+    """The Predictor's step model on bound buffers (frame preprocessed into the model's
+    input, next state copied back) gives exactly what `sess.run` with the state fed back
+    gives on preprocess_frame's frames; a result stays valid after the next push, and a
+    predict_window in between leaves the stream where it was."""
+    import onnxruntime as ort
+
+    from edgetraj.runtime.predictor import Predictor
+
+    path = exported_dir / "step.int8.onnx"
+    p = Predictor(path)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    shape = next(i.shape for i in sess.get_inputs() if i.name == "state_h")
+    h = c = np.zeros(shape, np.float32)
+    frames = random_frames(7, seed=3)
+    got, want = [], []
+    for i, f in enumerate(frames):
+        image = preprocess_frame(f, p.width, p.height)
+        y, h, c = sess.run(None, {"frame": image[None], "state_h": h, "state_c": c})
+        out = p.push(f, float(i))
+        np.testing.assert_array_equal(p.models[0].inputs["frame"][0], image)  # what it saw
+        if i == 3:
+            p.predict_window(frames[:p.n_past])
+        if out is not None:
+            got.append(out)
+            want.append(y.reshape(p.horizon, 2))
+    assert len(got) == len(frames) - p.n_past + 1
+    np.testing.assert_array_equal(np.array(got), np.array(want))  # kept results untouched
+    assert np.ptp(np.array(want), axis=0).max() > 0  # the frames move the output
+
+
+BLOCK_OPENVINO = """
+import importlib.abc, sys
+
+class _NoOpenVINO(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == "openvino" or name.startswith("openvino."):
+            raise ImportError(f"openvino is blocked in this test (import of {name})")
+        return None
+
+sys.meta_path.insert(0, _NoOpenVINO())
+"""
+
+
+def test_runtime_openvino_without_openvino_is_one_line_exit_2(exported_dir, synthetic_recording,
+                                                             tmp_path):
+    import os
+
+    site = tmp_path / "no_openvino_site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(BLOCK_OPENVINO)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(site), str(Path(__file__).resolve().parents[1])]))
+    model = str(exported_dir / "step.int8.onnx")
+    for args in (["predict", "--model", model, "--data", str(synthetic_recording), "--out",
+                  str(tmp_path / "p"), "--runtime", "openvino"],
+                 ["bench", "--e2e", model, "--runtime", "openvino"]):
+        r = subprocess.run([sys.executable, "-m", "edgetraj.cli", *args], capture_output=True,
+                           text=True, env=env, timeout=120)
+        assert r.returncode == 2, r.stderr[-2000:]
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and "pip install 'edgetraj[bench]'" in lines[0], r.stderr
+    assert not (tmp_path / "p").exists()
+    from edgetraj.runtime.predictor import Predictor
+
+    with pytest.raises(EdgetrajError, match="runtime: 'tensorrt' is not one of ort, openvino"):
+        Predictor(model, runtime="tensorrt")
