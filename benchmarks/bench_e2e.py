@@ -1,14 +1,15 @@
 """End to end (issue 23): what a deployed push costs beside the model alone, in one run.
 
     .venv/bin/python benchmarks/bench_e2e.py [--runs 500] [--warmup 50] [--export DIR]
-        [--data REC] [--noise] [--out benchmarks/results]
+        [--data REC] [--noise] [--runtime ort|openvino] [--out benchmarks/results]
 
 Exports a fresh default-architecture model (one epoch on the synthetic drive; latency does
 not depend on training) unless --export names an export folder, then runs, interleaved
 round by round on 2 pinned cores (`run_bench(e2e=...)`): for the INT8 and the FP32 step
 model, `Predictor.push(frame_bgr, t)` on camera-size 800x600 BGR frames (decoded PNGs of the
 recording, or with --noise fixed-seed noise), the step model's own session run, and
-`preprocess_frame` alone. Reports push p50 / step p50 (goal <= 1.3x) and the split: the
+`preprocess_frame` alone; with --runtime openvino the step models and the Predictor run on
+OpenVINO (the `bench` extra) instead of ONNX Runtime. Reports push p50 / step p50 (goal <= 1.3x) and the split: the
 preprocessing, the model, and the rest of the push (checks, copies, state). Writes
 e2e.md and e2e.json to --out.
 """
@@ -53,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--export", type=Path, help="an export folder (default: export afresh)")
     ap.add_argument("--data", type=Path, help="recording whose frames are pushed")
     ap.add_argument("--noise", action="store_true", help="push fixed-seed noise instead")
+    ap.add_argument("--runtime", choices=["ort", "openvino"], default="ort")
     ap.add_argument("--out", type=Path, default=_fixtures.ROOT / "benchmarks" / "results")
     args = ap.parse_args(argv)
 
@@ -67,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
             e = _fixtures.export_or_fresh(work, rec, args.export, "bench_e2e")
             r = run_bench([], threads=args.threads, warmup=args.warmup, runs=args.runs,
                           data=None if args.noise else rec,
-                          e2e=[e / "step.int8.onnx", e / "step.fp32.onnx"], progress=True)
+                          e2e=[e / "step.int8.onnx", e / "step.fp32.onnx"], progress=True,
+                          runtime=args.runtime)
         except EdgetrajError as err:
             print(f"bench_e2e: error: {err}", file=sys.stderr)
             return 2
@@ -75,8 +78,10 @@ def main(argv: list[str] | None = None) -> int:
     lines = split_lines(r)
     print("\n".join(lines))
     args.out.mkdir(parents=True, exist_ok=True)
-    write_json(args.out / "e2e.json", r)
-    write_text(args.out / "e2e.md", "# End to end: Predictor.push vs the step model alone\n\n"
+    name = "e2e" if args.runtime == "ort" else f"e2e_{args.runtime}"
+    write_json(args.out / f"{name}.json", r)
+    write_text(args.out / f"{name}.md", "# End to end: Predictor.push vs the step model alone "
+               f"({args.runtime})\n\n"
                + "\n".join(lines) + "\n\n" + format_markdown(r))
     return 0
 
