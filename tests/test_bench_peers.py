@@ -425,3 +425,29 @@ def test_nncf_quantizes_on_our_calibration_feeds_and_runs_on_both_runtimes(train
     ops = {n.op_type for n in onnx.load(out["nncf_onnx"]).graph.node}
     assert {"QuantizeLinear", "DequantizeLinear"} <= ops
     assert Path(out["nncf_ov_xml"]).is_file()
+
+
+@needs_openvino
+def test_predict_runtime_openvino_predicts_what_ort_predicts(models, synthetic_recording,
+                                                            tmp_path):
+    """`edgetraj predict --runtime openvino` through the CLI: the same frames predicted, the
+    trajectories ORT's within the INT8 tolerance above, the runtime recorded."""
+    import json
+
+    from click.testing import CliRunner
+
+    from edgetraj.cli import cli
+
+    got = {}
+    for runtime in ("ort", "openvino"):
+        out = tmp_path / runtime
+        r = CliRunner().invoke(cli, ["predict", "--model", str(models["step.int8"]), "--data",
+                                     str(synthetic_recording), "--out", str(out), "--every", "0",
+                                     "--runtime", runtime])
+        assert r.exit_code == 0, r.output
+        got[runtime] = json.loads((out / "predictions.json").read_text())
+    a, b = got["ort"], got["openvino"]
+    assert (a["runtime"], b["runtime"]) == ("ort", "openvino")
+    assert [f["row"] for f in a["per_frame"]] == [f["row"] for f in b["per_frame"]]
+    np.testing.assert_allclose([f["pred"] for f in b["per_frame"]],
+                               [f["pred"] for f in a["per_frame"]], atol=0.05, rtol=0)

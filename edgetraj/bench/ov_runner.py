@@ -1,6 +1,8 @@
 """OpenVINO's CPU plugin on a window or step model, measured at its best: set up the way its
 own `benchmark_app -hint none -nstreams 1 -nthreads N` (batch reshaped) sets it up, so that
 bench's figure agrees with OpenVINO's tool (benchmarks/bench_peers.py checks it, within 10 %).
+The setup itself (compile, hint, shared tensors) is the runtime's,
+edgetraj/runtime/openvino_session.py, which `Predictor(..., runtime="openvino")` runs too.
 The older runner compiled the ONNX file as it was and fed a dict per call; benchmark_app
 was then 1.35-1.48x faster on the same model. What it does instead:
 - static input shapes: the model is reshaped to the shapes bench feeds before it is
