@@ -127,7 +127,7 @@ def openvino_predict(source: Path, ds, w, threads: int) -> np.ndarray:
     """(N, H, 2) predictions through OpenVINO, compiled as bench times it (batch 1)."""
     import openvino as ov
 
-    from edgetraj.bench.ov_runner import OpenVINORequest, compile_static
+    from edgetraj.runtime.openvino_session import OpenVINORequest, compile_static
 
     core = ov.Core()
     odometry = any("odometry" in i.get_names() for i in core.read_model(str(source)).inputs)

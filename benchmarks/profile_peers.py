@@ -72,7 +72,7 @@ def openvino_profile(path: str, feed: dict, runs: int, threads: int) -> dict[str
     """Microseconds per run, summed per (layer type, kernel), from OpenVINO's counters."""
     import openvino as ov
 
-    from edgetraj.bench.ov_runner import OpenVINORequest, compile_config
+    from edgetraj.runtime.openvino_session import OpenVINORequest, compile_config
 
     core = ov.Core()
     model = core.read_model(path)
