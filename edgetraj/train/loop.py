@@ -34,6 +34,7 @@ from edgetraj.data.dataset import Dataset, check_finite, load_dataset
 from edgetraj.data.stops import stopping_windows
 from edgetraj.data.windows import Windows
 from edgetraj.errors import EdgetrajError, first_line
+from edgetraj.train.ddp import DataParallel
 from edgetraj.train.model import TrajectoryNet, build_model, count_parameters
 from edgetraj.train.run_folder import (
     STATE,
@@ -175,15 +176,19 @@ def train(data_paths, out: str | Path, cfg: Config, resume: bool = False,
     ended (edgetraj.train.run_folder)."""
     folder, cfg = open_run_folder(Path(out), cfg, resume, log)
     try:
-        return _train(folder, data_paths, cfg, progress, log, mine, on_epoch)
+        return train_in_folder(folder, data_paths, cfg, progress, log, mine, on_epoch)
     except BaseException:
         folder.discard_if_unfinished()
         raise
 
 
-def _train(folder: RunFolder, data_paths, cfg: Config, progress: bool, log, mine,
-           on_epoch) -> dict:
+def train_in_folder(folder: RunFolder, data_paths, cfg: Config, progress: bool, log, mine,
+                    on_epoch, ddp: DataParallel | None = None) -> dict:
+    """train() in a folder open_run_folder opened. With `ddp`, this process is one rank of
+    data-parallel training (edgetraj.train.ddp): it trains its shard of every global batch,
+    and only rank 0 writes the folder (edgetraj.scale.ddp_train launches the ranks)."""
     out = folder.path
+    writes = ddp is None or ddp.writes
     set_determinism(cfg.train.seed, cfg.train.threads)
     ds = load_dataset(data_paths, cfg.data, progress=progress, mine=mine)
     tr, va = ds.split("train"), ds.split("val")
@@ -196,11 +201,13 @@ def _train(folder: RunFolder, data_paths, cfg: Config, progress: bool, log, mine
     _normalise_targets(model, tr, cfg)
     opt = make_optimizer(model, cfg)
     rng = np.random.default_rng(cfg.train.seed)
-    save_config(cfg, out / "config.json")
+    if writes:
+        save_config(cfg, out / "config.json")
     state = _Progress()
     if folder.resuming:
         state = _resume_state(out, model, opt, rng, ds.sources, log,
                               lambda: _epoch_batches(tr, cfg, rng))
+    net = model if ddp is None else ddp.wrap(model)
     run = {
         "edgetraj_version": __version__, "torch_version": torch.__version__,
         # where each table sits from the run folder too: found again if both moved together
@@ -208,7 +215,7 @@ def _train(folder: RunFolder, data_paths, cfg: Config, progress: bool, log, mine
                     for s in ds.sources],
         "windows": {"train": len(tr), "val": len(va), "test": len(ds.split("test"))},
         "parameters": count_parameters(model),
-    }
+    } | ({} if ddp is None else {"workers": ddp.world})
     # per-window loss weights (all 1 unless train.stop_weight says otherwise)
     weights = _stop_weights(tr, cfg.train.stop_weight).astype(np.float32)
     val_weights = _stop_weights(va, cfg.train.stop_weight)
@@ -216,8 +223,11 @@ def _train(folder: RunFolder, data_paths, cfg: Config, progress: bool, log, mine
     for epoch in epochs:
         t0 = time.perf_counter()
         lr = epoch_lr(cfg, epoch)
-        train_loss = _train_epoch(model, opt, ds, tr, cfg, epoch, lr, rng, weights)
-        val_loss, val_ade = _validate(model, ds, va, cfg.train.overshoot_weight, val_weights)
+        if ddp is not None:
+            ddp.seed_epoch(cfg.train.seed, epoch)
+        train_loss = _train_epoch(model, opt, ds, tr, cfg, epoch, lr, rng, weights, net, ddp)
+        val_loss, val_ade = _validate(model, ds, va, cfg.train.overshoot_weight, val_weights,
+                                      ddp)
         _check_losses(epoch, train_loss, val_loss, ds)
         state.rows.append({
             "epoch": epoch, "train_loss": f"{train_loss:.6f}", "val_loss": f"{val_loss:.6f}",
@@ -225,7 +235,7 @@ def _train(folder: RunFolder, data_paths, cfg: Config, progress: bool, log, mine
             "seconds": f"{time.perf_counter() - t0:.2f}"})
         _end_epoch(out, model, opt, state, epoch,
                    val_ade if cfg.train.select == "val_ade" else val_loss,
-                   {"rng": rng_state(rng), "data": data_identity(ds.sources)})
+                   {"rng": rng_state(rng), "data": data_identity(ds.sources)}, writes)
         if bar is not None:
             bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_loss:.3f}", ade=f"{val_ade:.2f}m")
         else:
@@ -239,7 +249,8 @@ def _train(folder: RunFolder, data_paths, cfg: Config, progress: bool, log, mine
     run |= {"best_epoch": state.best_epoch, "selected_on": cfg.train.select,
             "best_" + cfg.train.select: state.best_val,
             "epochs_run": int(state.rows[-1]["epoch"]) if state.rows else 0}
-    write_json(out / "run.json", run)
+    if writes:
+        write_json(out / "run.json", run)
     return run
 
 
@@ -311,25 +322,36 @@ def _epoch_range(start: int, epochs: int, progress: bool):
 
 
 def _train_epoch(model: TrajectoryNet, opt, ds: Dataset, tr: Windows, cfg: Config, epoch: int,
-                 lr: float, rng: np.random.Generator, weights: np.ndarray) -> float:
-    """One pass over the train split at learning rate `lr`; the mean loss per window."""
+                 lr: float, rng: np.random.Generator, weights: np.ndarray, net=None,
+                 ddp: DataParallel | None = None) -> float:
+    """One pass over the train split at learning rate `lr`; the mean loss per window. With
+    `ddp`, `net` is the DDP module and this rank trains its shard of each global batch."""
     for group in opt.param_groups:
         group["lr"] = lr
     stop_weighted = cfg.train.stop_weight != 1.0 and epoch >= cfg.train.stop_weight_from_epoch
     model.train()
     total, count = 0.0, 0
     for idx in _epoch_batches(tr, cfg, rng):
-        if len(idx) < 2:
+        if len(idx) < (2 if ddp is None else ddp.min_batch()):
             continue  # BatchNorm needs more than one sample
-        frames, index, odo, target = batch_tensors(ds, tr, idx, cfg.train.augment_shift_px, rng)
-        out_n = model.forward_shared(frames, index, odo)
+        mine, scale = idx, 1.0
+        if ddp is not None:
+            mine, scale = ddp.prepare_batch(tr.frame_idx, idx, weights if stop_weighted else None)
+        frames, index, odo, target = batch_tensors(ds, tr, mine, cfg.train.augment_shift_px, rng)
+        if ddp is None:
+            out_n = model.forward_shared(frames, index, odo)
+        else:
+            out_n = net(frames, index, odo)
         loss = batch_loss(model, out_n, target, cfg.train.overshoot_weight,
-                          torch.from_numpy(weights[idx]) if stop_weighted else None)
+                          torch.from_numpy(weights[mine]) if stop_weighted else None)
         opt.zero_grad()
-        loss.backward()
+        (loss if ddp is None else loss * scale).backward()
         opt.step()
-        total += loss.item() * len(idx)
+        # with ddp: this rank's part of the global batch's mean loss, summed over the ranks below
+        total += loss.item() * (len(idx) if ddp is None else scale / ddp.world * len(idx))
         count += len(idx)
+    if ddp is not None:
+        total = ddp.sum([total])[0]
     return total / max(count, 1)
 
 
@@ -358,10 +380,14 @@ def batch_loss(model: TrajectoryNet, out_n, target, overshoot_weight: float = 1.
 
 
 def _validate(model: TrajectoryNet, ds: Dataset, va: Windows, overshoot_weight: float,
-              val_weights: np.ndarray) -> tuple[float, float]:
+              val_weights: np.ndarray, ddp: DataParallel | None = None) -> tuple[float, float]:
     """(val loss, val ADE in metres). The loss is the training objective on the val split,
-    weighted alike, so that selection and early stopping judge what the training optimises."""
-    val_pred = predict(model, ds, va)
+    weighted alike, so that selection and early stopping judge what the training optimises.
+    With `ddp` each rank predicts a block of the windows and all get the whole."""
+    if ddp is None:
+        val_pred = predict(model, ds, va)
+    else:
+        val_pred = ddp.gather(predict(model, ds, va.select(ddp.shard_mask(len(va)))), len(va))
     std = model.target_std.numpy().reshape(-1, 2)
     val_err = window_losses((val_pred - va.target) / std, val_pred, va.target, overshoot_weight)
     val_loss = float(np.sum(val_err * val_weights) / np.sum(val_weights))
@@ -370,15 +396,19 @@ def _validate(model: TrajectoryNet, ds: Dataset, va: Windows, overshoot_weight: 
 
 
 def _end_epoch(out: Path, model: TrajectoryNet, opt, state: _Progress, epoch: int,
-               score: float, extra: dict) -> None:
+               score: float, extra: dict, write: bool = True) -> None:
     """Keep the best weights and write what a resume needs: the weights, the optimizer and
     metrics.csv first, state.json (with `extra`: the random state, the data) last, so that
-    the state a resume reads always has its files whole beside it."""
+    the state a resume reads always has its files whole beside it. `write` False (a DDP
+    rank other than 0): only update `state`."""
     if score < state.best_val - 1e-6:
         state.best_val, state.best_epoch, state.stale = score, epoch, 0
-        _save_state_dict(model.state_dict(), out / "model.safetensors")
+        if write:
+            _save_state_dict(model.state_dict(), out / "model.safetensors")
     else:
         state.stale += 1
+    if not write:
+        return
     _save_state_dict(model.state_dict(), out / "last.safetensors")
     tensors, meta = _optimizer_to_tensors(opt)
     _save_state_dict(tensors, out / "optimizer.safetensors")

@@ -1,0 +1,149 @@
+"""The hooks train/loop.py needs to train one global batch on N processes (DDP, gloo on CPU).
+
+The process group is started by whoever launches the ranks (Ray Train's TorchTrainer,
+edgetraj.scale.ddp_train); nothing here imports Ray. Every rank draws the same global
+batches from the same seeded numpy Generator and takes its contiguous 1/N of each one, so
+at the same seed and global batch the averaged gradient is the one process's:
+
+- the loss of each rank is scaled by N * (its share of the batch's loss weight), so DDP's
+  mean of the ranks' gradients is the gradient of the global batch's mean loss, also for a
+  last batch that does not split evenly and for stop-weighted windows;
+- BatchNorm in training mode normalises with the global batch's statistics
+  (`SyncedBatchNorm2d`: two differentiable all-reduces per layer, since torch's own
+  SyncBatchNorm runs on GPUs only). A frame that windows on two ranks share is encoded on
+  both and weighted 1/(ranks holding it), so the statistics are those of the one process's
+  unique frames;
+- dropout cannot match: each rank draws masks for its own frames. In DDP mode torch's
+  generator is seeded per (seed, epoch, rank) at the start of each epoch, so a resumed run
+  draws what the uninterrupted one drew. With dropout 0 the curves agree to float rounding.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.distributed.nn.functional import all_reduce as differentiable_all_reduce
+
+
+@dataclass
+class _FrameWeights:
+    """The current batch's per-frame weights in the BN statistics (set before each forward)."""
+
+    weights: torch.Tensor | None = None
+
+
+class SyncedBatchNorm2d(nn.BatchNorm2d):
+    """BatchNorm2d whose training statistics are the weighted ones over all ranks; the same
+    parameters and buffers (state_dict keys) as BatchNorm2d, and its eval mode unchanged."""
+
+    frame_weights: _FrameWeights
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training:
+            return super().forward(x)
+        w = self.frame_weights.weights.to(x.dtype).view(-1, 1, 1, 1)
+        count = w.sum() * x.shape[2] * x.shape[3]
+        # two passes (mean, then squared deviations): E[x^2] - E[x]^2 loses digits
+        total = differentiable_all_reduce(torch.cat([(x * w).sum((0, 2, 3)), count.view(1)]))
+        n = total[-1]
+        mean = total[:-1] / n
+        centred = x - mean.view(1, -1, 1, 1)
+        var = differentiable_all_reduce((centred * centred * w).sum((0, 2, 3))) / n
+        with torch.no_grad():
+            m = self.momentum
+            self.running_mean.mul_(1 - m).add_(mean.detach(), alpha=m)
+            self.running_var.mul_(1 - m).add_(var.detach() * (n / (n - 1)), alpha=m)
+            self.num_batches_tracked.add_(1)
+        scale = self.weight / torch.sqrt(var + self.eps)
+        return centred * scale.view(1, -1, 1, 1) + self.bias.view(1, -1, 1, 1)
+
+
+class _SharedForward(nn.Module):
+    """DDP wraps forward(); the loop calls forward_shared (frames encoded once per batch)."""
+
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, frames, index, odometry):
+        return self.net.forward_shared(frames, index, odometry)
+
+
+@dataclass
+class DataParallel:
+    """This process's rank among `world` ranks of an initialised gloo process group."""
+
+    rank: int
+    world: int
+    _weights: _FrameWeights = field(default_factory=_FrameWeights)
+
+    @classmethod
+    def from_process_group(cls) -> DataParallel:
+        return cls(dist.get_rank(), dist.get_world_size())
+
+    @property
+    def writes(self) -> bool:
+        """Rank 0 writes the run folder; the others compute the same numbers."""
+        return self.rank == 0
+
+    def wrap(self, model: nn.Module) -> nn.Module:
+        """Swap the model's BatchNorm2d for SyncedBatchNorm2d (in place: its state_dict stays
+        what build_model's loads) and return a DDP module whose forward is forward_shared."""
+        for mod in model.modules():
+            if type(mod) is nn.BatchNorm2d:
+                mod.__class__ = SyncedBatchNorm2d
+                mod.frame_weights = self._weights
+        # the buffers (BN statistics, target normalisation) are equal on every rank already
+        return nn.parallel.DistributedDataParallel(_SharedForward(model), broadcast_buffers=False)
+
+    def seed_epoch(self, seed: int, epoch: int) -> None:
+        torch.manual_seed(int(np.random.SeedSequence([seed, epoch, self.rank]).generate_state(1)[0]))
+
+    def min_batch(self) -> int:
+        """The smallest global batch trained on: every rank gets a window, BN two frames."""
+        return max(2, self.world)
+
+    def shard(self, idx: np.ndarray) -> np.ndarray:
+        return np.array_split(idx, self.world)[self.rank]
+
+    def prepare_batch(self, frame_idx: np.ndarray, idx: np.ndarray,
+                      window_weights: np.ndarray | None) -> tuple[np.ndarray, float]:
+        """This rank's windows of global batch `idx`, and the factor its mean loss is scaled
+        by. Sets the BN weights of its unique frames (sorted, as batch_tensors orders them):
+        1 / the number of ranks whose windows use that frame."""
+        shards = np.array_split(idx, self.world)
+        holders: dict[int, int] = {}
+        for s in shards:
+            for f in np.unique(frame_idx[s]):
+                holders[int(f)] = holders.get(int(f), 0) + 1
+        mine = shards[self.rank]
+        self._weights.weights = torch.tensor(
+            [1.0 / holders[int(f)] for f in np.unique(frame_idx[mine])], dtype=torch.float32)
+        w = np.ones(len(idx)) if window_weights is None else window_weights[idx]
+        local = np.ones(len(mine)) if window_weights is None else window_weights[mine]
+        return mine, self.world * float(local.sum()) / float(w.sum())
+
+    def sum(self, values: list[float]) -> list[float]:
+        t = torch.tensor(values, dtype=torch.float64)
+        dist.all_reduce(t)
+        return t.tolist()
+
+    def shard_mask(self, n: int) -> np.ndarray:
+        """This rank's contiguous block of n items (validation)."""
+        mask = np.zeros(n, bool)
+        mask[np.array_split(np.arange(n), self.world)[self.rank]] = True
+        return mask
+
+    def gather(self, part: np.ndarray, n: int) -> np.ndarray:
+        """The ranks' shard_mask(n) blocks of an array, concatenated in rank order (on every
+        rank)."""
+        sizes = [len(s) for s in np.array_split(np.arange(n), self.world)]
+        buf = torch.zeros((max(sizes),) + part.shape[1:], dtype=torch.from_numpy(part).dtype)
+        buf[:len(part)] = torch.from_numpy(part)
+        parts = [torch.empty_like(buf) for _ in range(self.world)]
+        dist.all_gather(parts, buf)
+        return np.concatenate([p[:k].numpy() for p, k in zip(parts, sizes, strict=True)])
