@@ -26,8 +26,8 @@ test: $(STAMP)
 # Many drives and sweeps on Ray: installs the scale and sweep extras (pinned by
 # constraints.txt), runs their tests.
 test-scale: $(STAMP)
-	$(BIN)/pip install -q -c constraints.txt -e '.[scale,sweep]'
-	$(BIN)/python -m pytest -q tests/test_scale.py tests/test_frame_store.py tests/test_sweep.py
+	$(BIN)/pip install -q -c constraints.txt -e '.[scale,sweep,ddp]'
+	$(BIN)/python -m pytest -q tests/test_scale.py tests/test_frame_store.py tests/test_sweep.py tests/test_ddp.py
 
 # The Ethos-U target (docs/npu.md): its own venv, since the npu extra pins typing_extensions
 # below what constraints.txt pins (constraints-npu.txt says why); ~2.2 GB, not needed by `test`.

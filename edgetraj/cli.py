@@ -445,16 +445,32 @@ def _simulate_many(out, level, seeds, frames, address, workers, frame_store, qui
               help="TOML config file ([data], [model], [train] tables).")
 @_set_option
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last epoch.")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 1024),
+              help="Data-parallel processes (DDP on Ray Train, each with train.threads "
+                   "threads; extra `ddp`, docs/scale.md); 1 trains in this process.")
+@click.option("--address", metavar="ADDR",
+              help="With --workers > 1: the Ray cluster (HOST:PORT, ray://HOST:PORT, auto); "
+                   "default: this machine.")
 @_quiet_option
 @_json_option
-def train(data, out, mine, config_path, overrides, resume, quiet, as_json):
+def train(data, out, mine, config_path, overrides, resume, workers, address, quiet, as_json):
     """Train the CNN-LSTM on the recordings' train split."""
     from edgetraj.config import load_config
-    from edgetraj.train.loop import train as train_run
 
     cfg = load_config(config_path, list(overrides))
-    run = train_run(list(data), out, cfg, resume=resume, progress=not quiet, log=_note,
-                    mine=list(mine))
+    if workers > 1:
+        from edgetraj.scale.ddp_train import train_ddp
+
+        run = train_ddp(list(data), out, cfg, workers=workers, address=address, resume=resume,
+                        log=_note, mine=list(mine))
+    elif address:
+        raise EdgetrajError("--address: only with --workers 2 or more (one worker trains in "
+                            "this process)")
+    else:
+        from edgetraj.train.loop import train as train_run
+
+        run = train_run(list(data), out, cfg, resume=resume, progress=not quiet, log=_note,
+                        mine=list(mine))
 
     def summary_line(run):
         sel = run["selected_on"]

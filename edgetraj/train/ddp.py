@@ -97,8 +97,10 @@ class DataParallel:
             if type(mod) is nn.BatchNorm2d:
                 mod.__class__ = SyncedBatchNorm2d
                 mod.frame_weights = self._weights
-        # the buffers (BN statistics, target normalisation) are equal on every rank already
-        return nn.parallel.DistributedDataParallel(_SharedForward(model), broadcast_buffers=False)
+        # the buffers (BN statistics, target normalisation) stay equal on every rank: no
+        # broadcast of rank 0's before each forward
+        return nn.parallel.DistributedDataParallel(_SharedForward(model),
+                                                   forward_sync_buffers=False)
 
     def seed_epoch(self, seed: int, epoch: int) -> None:
         torch.manual_seed(int(np.random.SeedSequence([seed, epoch, self.rank]).generate_state(1)[0]))

@@ -1,0 +1,208 @@
+"""`train --workers N`: data-parallel training on Ray Train (edgetraj.scale.ddp_train) on the
+tiny config and the synthetic drive. Two workers give one worker's validation curve at the
+same global batch and seed (dropout off: each rank draws its own masks), the run folder is
+the single-process format, a run stopped mid-training and resumed equals the uninterrupted
+run, and the user's mistakes are one line before Ray starts."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+pytest.importorskip("ray.train.torch", reason="the ddp extra is not installed: "
+                    "pip install 'edgetraj[ddp]'")
+
+from conftest import tiny_config, train_tiny  # noqa: E402
+from safetensors.numpy import load_file  # noqa: E402
+
+from edgetraj.cli import cli  # noqa: E402
+from edgetraj.scale.ddp_train import train_ddp  # noqa: E402
+from edgetraj.train.loop import load_run  # noqa: E402
+
+# Dropout off (its masks are per rank); 2-pixel shifts on (one numpy draw per global batch,
+# the same on every rank); batches of 15 split 8/7 (the loss scaling), and windows of one
+# batch share frames across the ranks (the weighted BN statistics).
+SAME_CURVE = ("model.fc_dropout=0", "model.lstm_dropout=0", "train.augment_shift_px=2",
+              "train.threads=1", "train.epochs=3", "train.batch_size=15")
+# What "the same curve" means: float reduction order (gloo's all-reduce of the gradients,
+# the BN statistics summed over ranks) moves the losses in the 6th digit after 3 epochs.
+REL_TOL = 1e-4
+
+
+def _metrics(run) -> list[dict]:
+    with open(run / "metrics.csv") as f:
+        return [{k: float(v) for k, v in r.items() if k != "seconds"} for r in csv.DictReader(f)]
+
+
+@pytest.fixture(scope="module")
+def one_and_two(synthetic_recording, tmp_path_factory):
+    base = tmp_path_factory.mktemp("ddp")
+    train_tiny(synthetic_recording, base / "one", *SAME_CURVE)
+    epochs = []
+    run = train_ddp([synthetic_recording], base / "two", tiny_config(*SAME_CURVE), workers=2,
+                    log=lambda m: None, on_epoch=epochs.append)
+    return base / "one", base / "two", run, epochs
+
+
+def test_two_workers_give_one_workers_validation_curve(one_and_two):
+    one, two, run, epochs = one_and_two
+    a, b = _metrics(one), _metrics(two)
+    assert [r["epoch"] for r in b] == [1, 2, 3]
+    for ra, rb in zip(a, b, strict=True):
+        for key in ("train_loss", "val_loss", "val_ade_m"):
+            assert rb[key] == pytest.approx(ra[key], rel=REL_TOL), (ra["epoch"], key)
+    # the curve moves (a test that trained nothing would pass the comparison above)
+    assert a[0]["train_loss"] != a[-1]["train_loss"]
+    wa, wb = load_file(str(one / "model.safetensors")), load_file(str(two / "model.safetensors"))
+    assert wa.keys() == wb.keys()
+    # Adam's first steps move every weight by about +-lr whatever its gradient's size, so
+    # the rounding of a near-zero gradient shows as up to ~lr per step in the weights
+    for k in wa:  # the BN running statistics too: the ranks' are the global batch's
+        np.testing.assert_allclose(wb[k], wa[k], rtol=0, atol=5e-3, err_msg=k)
+    # the driver saw every epoch as it finished, with the numbers of metrics.csv
+    assert [e["epoch"] for e in epochs] == [1, 2, 3]
+    assert epochs[-1]["val_ade_m"] == pytest.approx(b[-1]["val_ade_m"])
+    assert run["workers"] == 2
+
+
+def test_the_run_folder_is_the_single_process_format(one_and_two):
+    one, two, _, _ = one_and_two
+    assert sorted(p.name for p in two.iterdir()) == sorted(p.name for p in one.iterdir())
+    model, cfg, meta = load_run(two)  # what export, evaluate and report read
+    assert cfg.to_dict() == tiny_config(*SAME_CURVE).to_dict()
+    assert meta["best_epoch"] == json.loads((one / "run.json").read_text())["best_epoch"]
+    assert type(model.encoder.stem_act[0]).__name__ == "BatchNorm2d"
+
+
+def test_stopped_and_resumed_equals_uninterrupted(synthetic_recording, tmp_path):
+    """Dropout on (a mask per rank, seeded per epoch); the driver is interrupted after epoch
+    1, which shuts Ray down with the workers in epoch 2; --resume finishes the run."""
+    extra = ("train.threads=1", "train.epochs=3")
+    full, part = tmp_path / "full", tmp_path / "part"
+    train_ddp([synthetic_recording], full, tiny_config(*extra), workers=2, log=lambda m: None)
+
+    def stop(row):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train_ddp([synthetic_recording], part, tiny_config(*extra), workers=2,
+                  log=lambda m: None, on_epoch=stop)
+    stopped_at = json.loads((part / "state.json").read_text())["epoch"]
+    assert stopped_at < 3
+    train_ddp([synthetic_recording], part, tiny_config(*extra), workers=2, resume=True,
+              log=lambda m: None)
+    assert _metrics(part) == _metrics(full)
+    for name in ("model.safetensors", "last.safetensors", "optimizer.safetensors"):
+        assert (part / name).read_bytes() == (full / name).read_bytes(), name
+
+
+# One global batch's gradient through edgetraj.train.ddp on `world` gloo ranks started by
+# hand (no Ray): rank 0 writes its gradients (DDP's average, equal on every rank).
+_GRADIENT = """
+import os, sys
+import numpy as np, torch, torch.distributed as dist
+from safetensors.numpy import save_file
+sys.path.insert(0, sys.argv[5])
+from conftest import tiny_config
+from edgetraj.data.dataset import load_dataset
+from edgetraj.train.ddp import DataParallel
+from edgetraj.train.loop import _normalise_targets, batch_loss, batch_tensors
+from edgetraj.train.model import build_model
+rank, world, rec, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
+dist.init_process_group("gloo", rank=rank, world_size=world)
+cfg = tiny_config("model.fc_dropout=0", "model.lstm_dropout=0", "train.threads=1")
+torch.manual_seed(0)
+torch.set_num_threads(1)
+ds = load_dataset([rec], cfg.data, progress=False)
+tr = ds.split("train")
+model = build_model(cfg)
+_normalise_targets(model, tr, cfg)
+rng = np.random.default_rng(1)
+idx = rng.permutation(len(tr))[:15]             # 8/7 windows on two ranks
+weights = rng.uniform(0.5, 2.0, len(tr)).astype(np.float32)  # stop-weighted windows
+ddp = DataParallel(rank, world)
+net = ddp.wrap(model)
+model.train()
+mine, scale = ddp.prepare_batch(tr.frame_idx, idx, weights)
+frames, index, odo, target = batch_tensors(ds, tr, mine)
+loss = batch_loss(model, net(frames, index, odo), target, 1.0, torch.from_numpy(weights[mine]))
+(loss * scale).backward()
+if rank == 0:
+    save_file({k: p.grad.numpy() for k, p in model.named_parameters()}
+              | {k: b.numpy() for k, b in model.named_buffers() if "running" in k}, out)
+dist.destroy_process_group()
+"""
+
+
+def _gradient(rec, out: Path, world: int, port: int) -> dict:
+    env = os.environ | {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port),
+                        "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    procs = [subprocess.Popen([sys.executable, "-c", _GRADIENT, str(r), str(world), str(rec),
+                               str(out), str(Path(__file__).parent)], env=env,
+                              stderr=subprocess.PIPE, text=True) for r in range(world)]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+    return load_file(str(out))
+
+
+def test_a_global_batch_on_two_ranks_has_one_ranks_gradient(synthetic_recording, tmp_path):
+    """The sharding, the loss scaling (uneven shards, weighted windows) and the BN
+    statistics over ranks (frames shared by both ranks weighted 1/2) against the same code
+    on one rank: equal to float rounding. (Against torch's own BatchNorm2d the early convs'
+    gradients differ by up to ~3 % relative: BN's backward cancels to ~1e-5 of the later
+    layers' gradients, where the two kernels' 1e-7 rounding shows.)"""
+    port = 29500 + os.getpid() % 400
+    one = _gradient(synthetic_recording, tmp_path / "one.safetensors", 1, port)
+    two = _gradient(synthetic_recording, tmp_path / "two.safetensors", 2, port + 1)
+    # the stem's bias feeds a BatchNorm, which removes it: its gradient is 0 up to rounding
+    bad = {k: float(np.abs(two[k] - one[k]).max() / np.abs(one[k]).max()) for k in one
+           if k != "encoder.stem.bias"
+           and not np.allclose(two[k], one[k], rtol=1e-4, atol=1e-4 * np.abs(one[k]).max())}
+    assert not bad, bad
+
+
+def _train_args(rec, out, *extra):
+    return ["train", "--data", str(rec), "--out", str(out), "--quiet", *extra]
+
+
+def test_unreachable_address_is_one_line(synthetic_recording, tmp_path):
+    out = tmp_path / "run"
+    res = CliRunner().invoke(cli, _train_args(synthetic_recording, out, "--workers", "2",
+                                              "--address", "127.0.0.1:9"))
+    assert res.exit_code == 2, res.output
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and "127.0.0.1:9: not reachable" in lines[0], res.output
+    assert not out.exists()
+
+
+def test_without_ray_train_workers_2_names_the_extra(synthetic_recording, tmp_path,
+                                                    monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray.train", None)
+    monkeypatch.setitem(sys.modules, "ray.train.torch", None)
+    out = tmp_path / "run"
+    res = CliRunner().invoke(cli, _train_args(synthetic_recording, out, "--workers", "2"))
+    assert res.exit_code == 2, res.output
+    assert res.output.strip() == ("edgetraj: error: train --workers 2 needs the ddp extra "
+                                  "(Ray Train): pip install 'edgetraj[ddp]'"), res.output
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (("--address", "127.0.0.1:9"), "--address: only with --workers 2 or more"),
+    (("--workers", "17"), "--workers 17: more than train.batch_size (16)"),
+])
+def test_options_refused_before_ray_starts(synthetic_recording, tmp_path, args, message):
+    res = CliRunner().invoke(cli, _train_args(synthetic_recording, tmp_path / "run", *args,
+                                              *[a for o in ("train.batch_size=16",)
+                                                for a in ("--set", o)]))
+    assert res.exit_code == 2, res.output
+    assert message in res.output, res.output
