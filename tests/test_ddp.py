@@ -206,3 +206,43 @@ def test_options_refused_before_ray_starts(synthetic_recording, tmp_path, args, 
                                                 for a in ("--set", o)]))
     assert res.exit_code == 2, res.output
     assert message in res.output, res.output
+
+
+# tests/conftest.py's tiny config as a one-point space
+_ONE_POINT_SPACE = """
+[space."train.lr"]
+choice = [0.001]
+
+[fixed]
+"data.n_past" = 3
+"data.horizon" = 3
+"data.image_width" = 64
+"data.image_height" = 48
+"model.stem_channels" = 16
+"model.conv_channels" = [32, 32, 64]
+"model.squeeze_channels" = 8
+"model.enc_fc1" = 64
+"model.enc_fc2" = 32
+"model.lstm_hidden" = 32
+"model.head_fc1" = 32
+"model.head_fc2" = 32
+"train.epochs" = 2
+"train.batch_size" = 16
+"""
+
+
+def test_a_sweep_trial_trains_on_two_workers(synthetic_recording, tmp_path):
+    pytest.importorskip("optuna", reason="the sweep extra is not installed")
+    from edgetraj.scale.sweep import run_sweep
+
+    (tmp_path / "space.toml").write_text(_ONE_POINT_SPACE)
+    out = tmp_path / "sweep"
+    summary = run_sweep([synthetic_recording], tmp_path / "space.toml", 1, "k210-kpu",
+                        out=out, max_concurrent=1, grace_epochs=2, workers_per_trial=2,
+                        log=lambda m: None)
+    (row,) = json.loads((out / "trials.json").read_text())
+    assert row["status"] == "completed", row["error"]
+    assert row["epoch"] == 2  # ASHA heard the epochs the workers trained
+    run = json.loads((out / "trials" / row["trial"] / "run" / "run.json").read_text())
+    assert run["workers"] == 2 and run["epochs_run"] == 2
+    assert summary["by_status"]["completed"] == 1

@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import tempfile
 import threading
 from collections.abc import Callable
@@ -57,6 +58,10 @@ def train_ddp(data_paths, out: str | Path, cfg: Config, workers: int = 2,
     # entries once, which the workers then open
     load_dataset(list(data_paths), cfg.data, progress=False, mine=list(mine))
     folder, cfg = open_run_folder(Path(out), cfg, resume, log)
+    # Ray starts its workers at nice 15 (RayConfig worker_niceness): on a shared machine the
+    # training ranks then get what nice-0 jobs leave, where one process trains at nice 0.
+    # An embedded Ray's raylet reads this when it starts; a cluster keeps its own setting.
+    os.environ.setdefault("RAY_worker_niceness", "0")
     try:
         with ray_session(address, workers * cfg.train.threads,
                          what=f"train --workers {workers}") as session, \

@@ -43,17 +43,20 @@ def run_sweep(data, space: str | Path, trials: int, device: str, fps: float = 10
               max_concurrent: int = 2, seed: int = 0, epochs: int | None = None, *,
               cpus_per_trial: int = 1, grace_epochs: int = 1, reduction_factor: int = 2,
               calib_samples: int = 16, first_trials: list[dict] | None = None,
-              log=print) -> dict:
+              workers_per_trial: int = 1, log=print) -> dict:
     """Search `space` (`paper` or a space TOML) with `trials` trials on the train/val
     splits of `data` (recordings or datasets) for the best val ADE among the configs whose
     INT8 model fits `device` at `fps`; writes the table, the plot, best.toml and the best
     config's test figures into `out` (sweep_results). `epochs` fixes train.epochs (for a
     quick pass over the paper's space). ASHA stops trials from epoch `grace_epochs` on,
-    keeping 1/`reduction_factor` at each rung. Returns the summary (sweep.json's results)."""
+    keeping 1/`reduction_factor` at each rung. `workers_per_trial` > 1 trains each trial on
+    that many DDP processes of `cpus_per_trial` threads (edgetraj.scale.ddp_train). Returns
+    the summary (sweep.json's results)."""
     t0 = time.perf_counter()
     out = Path(out).resolve()
     settings, meta = _prepare(data, space, trials, device, fps, seed, epochs, max_concurrent,
-                              cpus_per_trial, grace_epochs, reduction_factor, calib_samples)
+                              cpus_per_trial, grace_epochs, reduction_factor, calib_samples,
+                              workers_per_trial)
     meta["first_trials"] = [settings.space.encode_point(p) for p in first_trials or []]
     _check_out(out, meta, resume)
     _import_tune()  # the extra's absence is one line before Ray starts, too
@@ -77,7 +80,8 @@ def run_sweep(data, space: str | Path, trials: int, device: str, fps: float = 10
 
 
 def _prepare(data, space, trials, device, fps, seed, epochs, max_concurrent, cpus_per_trial,
-             grace_epochs, reduction_factor, calib_samples) -> tuple[TrialSettings, dict]:
+             grace_epochs, reduction_factor, calib_samples,
+             workers_per_trial: int = 1) -> tuple[TrialSettings, dict]:
     """The trials' shared settings and sweep.json's head, every input checked."""
     from edgetraj.budget import load_device
 
@@ -85,7 +89,8 @@ def _prepare(data, space, trials, device, fps, seed, epochs, max_concurrent, cpu
                              ("cpus_per_trial", cpus_per_trial, 1),
                              ("grace_epochs", grace_epochs, 1),
                              ("reduction_factor", reduction_factor, 2),
-                             ("calib_samples", calib_samples, 1)):
+                             ("calib_samples", calib_samples, 1),
+                             ("workers_per_trial", workers_per_trial, 1)):
         if not isinstance(value, int) or value < low:
             raise EdgetrajError(f"{name}: must be an integer >= {low}, got {value!r}")
     if epochs is not None and (not isinstance(epochs, int) or epochs < 1):
@@ -97,13 +102,15 @@ def _prepare(data, space, trials, device, fps, seed, epochs, max_concurrent, cpu
     paths = _check_data(data, space)
     # the profile's file by absolute path: the workers may run in other folders
     settings = TrialSettings(paths, space, str(Path(dev.source).resolve()), float(fps),
-                             calib_samples, cpus_per_trial)
+                             calib_samples, cpus_per_trial, workers_per_trial)
     meta = {"edgetraj_version": __version__, "data": list(paths), "space": space.to_dict(),
             "trials": trials, "device": dev.name, "device_source": dev.source,
             "device_profile": dev.summary(), "fps": float(fps), "seed": seed, "epochs": epochs,
             "max_concurrent": max_concurrent, "cpus_per_trial": cpus_per_trial,
             "grace_epochs": grace_epochs, "reduction_factor": reduction_factor,
             "calib_samples": calib_samples}
+    if workers_per_trial > 1:  # absent otherwise: sweep.json as before
+        meta["workers_per_trial"] = workers_per_trial
     return settings, meta
 
 
@@ -175,8 +182,10 @@ def _fit(out: Path, settings: TrialSettings, meta: dict, resume: bool, log):
     """Run (or continue) the Tuner; its ResultGrid. Tune's own console output goes to
     stderr, so that stdout holds only the result (the CLI's --json)."""
     tune, ASHAScheduler, _ = _import_tune()
-    trainable = tune.with_resources(_trainable(settings, str(out / TRIALS_DIR)),
-                                    {"cpu": meta["cpus_per_trial"]})
+    # a DDP trial's training reserves its workers' CPUs itself (Ray Train): the trial's own
+    # process takes none, or its trainer could never be placed beside it
+    cpu = meta["cpus_per_trial"] if settings.workers == 1 else 0
+    trainable = tune.with_resources(_trainable(settings, str(out / TRIALS_DIR)), {"cpu": cpu})
     path = out / TUNE_DIR
     if resume and tune.Tuner.can_restore(str(path)):
         tuner = tune.Tuner.restore(str(path), trainable=trainable, resume_unfinished=True,

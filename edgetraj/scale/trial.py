@@ -49,6 +49,7 @@ class TrialSettings:
     fps: float
     calib_samples: int = 16
     threads: int = 1        # ONNX Runtime threads of the export's checks
+    workers: int = 1        # training processes (> 1: DDP on Ray Train, scale/ddp_train.py)
 
 
 def run_trial(settings: TrialSettings, drawn: dict, trial_dir: Path,
@@ -112,6 +113,12 @@ def _train(cfg, settings: TrialSettings, run_dir: Path, row: dict, report) -> No
             # would end it before its export
             report(_reportable(row))
 
+    if settings.workers > 1:  # on_epoch is called here, in the trial's thread, as below
+        from edgetraj.scale.ddp_train import train_ddp
+
+        train_ddp(list(settings.data), run_dir, cfg, workers=settings.workers, resume=resume,
+                  log=lambda m: None, on_epoch=on_epoch)
+        return
     train(list(settings.data), run_dir, cfg, resume=resume, progress=False,
           log=lambda m: None, on_epoch=on_epoch)
 

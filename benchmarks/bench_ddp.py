@@ -1,0 +1,171 @@
+"""Data-parallel training: 2 workers (`train --workers 2`, Ray Train DDP) vs 1, same run.
+
+    .venv/bin/python benchmarks/bench_ddp.py [--frames 300] [--epochs 3] [--repeats 2]
+                                             [--workers 2] [--json OUT.json] [--md OUT.md]
+
+The default model and input size (128x96) at the default global batch (50), 1 torch thread
+per worker, on the synthetic drive (edgetraj/testing.py), its frame store warm. Each repeat
+trains the plain single-process loop (what `--workers 1` runs) and then `--workers` DDP
+workers on an embedded Ray, alternately, so both see the same machine load. Throughput is
+train windows per second of epoch time (an epoch's training and its validation, from
+metrics.csv), the first epoch left out as warm-up; the ratio is the goal (>= 1.6x with 2
+workers). Ray's start-up and the workers' set-up are reported on their own.
+
+What else limits the ratio is printed beside it: the frames that both ranks of a batch
+encode (windows share frames, and a rank encodes every frame its windows use), and the load
+average, since a second worker only helps with an idle core to run on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+GOAL_RATIO = 1.6
+FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_tile", "amx_int8")
+
+
+def _cpu() -> dict:
+    from _fixtures import cpu_model
+
+    words = set(Path("/proc/cpuinfo").read_text().split()) if Path("/proc/cpuinfo").is_file() else set()
+    return {"cpu": cpu_model(), "cores": len(os.sched_getaffinity(0)),
+            "flags": {f: f in words for f in FLAGS}}
+
+
+def _load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+def _epoch_seconds(run: Path) -> list[float]:
+    with open(run / "metrics.csv") as f:
+        return [float(r["seconds"]) for r in csv.DictReader(f)]
+
+
+def _one(rec: Path, out: Path, overrides: list[str], workers: int) -> dict:
+    from edgetraj.config import load_config
+
+    cfg = load_config(None, overrides)
+    t0, cpu0 = time.perf_counter(), time.process_time()
+    if workers == 1:
+        from edgetraj.train.loop import train
+
+        run = train([rec], out, cfg, progress=False, log=lambda m: None)
+    else:
+        from edgetraj.scale.ddp_train import train_ddp
+
+        run = train_ddp([rec], out, cfg, workers=workers, log=lambda m: None)
+    wall = time.perf_counter() - t0
+    seconds = _epoch_seconds(out)
+    steady = statistics.median(seconds[1:] if len(seconds) > 1 else seconds)
+    # the share of a core this process got (1 worker: all the training; DDP: the driver only)
+    cores = (time.process_time() - cpu0) / wall
+    return {"workers": workers, "wall_s": round(wall, 1), "driver_cores": round(cores, 2),
+            "epoch_s": [round(s, 2) for s in seconds], "steady_epoch_s": round(steady, 2),
+            "windows_per_s": round(run["windows"]["train"] / steady, 1),
+            "set_up_s": round(wall - sum(seconds), 1)}
+
+
+def duplicated_frames(rec: Path, overrides: list[str], workers: int) -> dict:
+    """Encoder passes of one epoch's batches: one process encodes each batch's unique frames
+    once; `workers` ranks encode every frame their own windows use."""
+    from edgetraj.config import load_config
+    from edgetraj.data.dataset import load_dataset
+    from edgetraj.train.loop import _epoch_batches
+
+    cfg = load_config(None, overrides)
+    tr = load_dataset([rec], cfg.data, progress=False).split("train")
+    one = ranks = 0
+    for idx in _epoch_batches(tr, cfg, np.random.default_rng(cfg.train.seed)):
+        one += len(np.unique(tr.frame_idx[idx]))
+        ranks += sum(len(np.unique(tr.frame_idx[s])) for s in np.array_split(idx, workers))
+    return {"frames_one_process": one, "frames_all_ranks": ranks,
+            "encoder_work_per_rank": round(ranks / workers / one, 3),
+            "ratio_bound": round(one * workers / ranks, 2)}
+
+
+def to_markdown(r: dict) -> str:
+    cpu = r["machine"]
+    flags = ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in cpu["flags"].items())
+    w = r["workers"]
+    lines = [f"CPU: {cpu['cpu']}, {cpu['cores']} cores; flags: {flags}", "",
+             f"{r['frames']} frames, {r['train_windows']} train windows, batch "
+             f"{r['batch_size']}, {r['epochs']} epochs, 1 torch thread per worker", "",
+             "| repeat | 1 worker windows/s | epoch s | cores it got | "
+             f"{w} workers windows/s | epoch s | ratio | Ray + workers' set-up s | "
+             "load before / after |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for i, (a, b) in enumerate(r["pairs"], 1):
+        lines.append(f"| {i} | {a['windows_per_s']} | {a['steady_epoch_s']} | "
+                     f"{a['driver_cores']} | "
+                     f"{b['windows_per_s']} | {b['steady_epoch_s']} | {b['ratio']} | "
+                     f"{b['set_up_s']} | {a['load_before']} / {b['load_after']} |")
+    d = r["duplication"]
+    lines += ["", f"**ratio {w} workers / 1 (goal >= {GOAL_RATIO}): {r['ratio']}** (median "
+              f"of the repeats)", "",
+              f"Frames encoded per epoch: {d['frames_one_process']} by one process, "
+              f"{d['frames_all_ranks']} by the {w} ranks together (each rank does "
+              f"{d['encoder_work_per_rank']} of the one process's encoder work): the "
+              f"encoder alone bounds the ratio at {d['ratio_bound']}."]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--epochs", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--batch-size", type=int, default=50)
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--md", type=Path, default=None)
+    args = ap.parse_args(argv)
+    from _fixtures import synthetic_recording
+
+    overrides = [f"train.epochs={args.epochs}", f"train.batch_size={args.batch_size}",
+                 "train.threads=1", "train.patience=1000"]
+    pairs = []
+    with tempfile.TemporaryDirectory(prefix="edgetraj-bench-ddp-") as tmp:
+        work = Path(tmp)
+        os.environ.setdefault("EDGETRAJ_CACHE", str(work / "cache"))  # the workers inherit it
+        rec = synthetic_recording(work / "rec", n_frames=args.frames)
+        dup = duplicated_frames(rec, overrides, args.workers)  # also warms the frame store
+        for i in range(args.repeats):
+            pair = []
+            for workers in (1, args.workers):
+                load0 = _load()
+                row = _one(rec, work / f"run-{i}-{workers}", overrides, workers)
+                pair.append(row | {"load_before": load0, "load_after": _load()})
+                print(f"repeat {i + 1}, {workers} worker(s): {row}", file=sys.stderr, flush=True)
+            pair[1]["ratio"] = round(pair[1]["windows_per_s"] / pair[0]["windows_per_s"], 2)
+            pairs.append(pair)
+        from edgetraj.config import load_config
+        from edgetraj.data.dataset import load_dataset
+
+        windows = len(load_dataset([rec], load_config(None, overrides).data,
+                                   progress=False).split("train"))
+    result = {"frames": args.frames, "epochs": args.epochs, "batch_size": args.batch_size,
+              "workers": args.workers, "train_windows": windows, "pairs": pairs,
+              "ratio": round(statistics.median(p[1]["ratio"] for p in pairs), 2),
+              "goal_ratio": GOAL_RATIO, "duplication": dup, "machine": _cpu(),
+              "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+    md = to_markdown(result)
+    print(md)
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    if args.md:
+        args.md.write_text(f"# bench_ddp ({result['date']})\n\n{md}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
