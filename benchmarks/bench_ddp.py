@@ -52,25 +52,52 @@ def _epoch_seconds(run: Path) -> list[float]:
         return [float(r["seconds"]) for r in csv.DictReader(f)]
 
 
+def _train_worker_cpu_s() -> float:
+    """CPU seconds so far of the Ray Train worker processes on this machine (/proc)."""
+    total, tick = 0.0, os.sysconf("SC_CLK_TCK")
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            if not Path(f"/proc/{pid}/cmdline").read_bytes().startswith(b"ray::RayTrainWorker"):
+                continue
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # gone meanwhile
+        total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+    return total
+
+
 def _one(rec: Path, out: Path, overrides: list[str], workers: int) -> dict:
     from edgetraj.config import load_config
 
     cfg = load_config(None, overrides)
-    t0, cpu0 = time.perf_counter(), time.process_time()
+    marks: dict = {}  # epoch -> (wall, CPU s of the training processes) as it ended
+
+    def on_epoch(row: dict) -> None:
+        cpu = time.process_time() if workers == 1 else _train_worker_cpu_s()
+        marks[row["epoch"]] = (time.perf_counter(), cpu)
+
+    t0 = time.perf_counter()
     if workers == 1:
         from edgetraj.train.loop import train
 
-        run = train([rec], out, cfg, progress=False, log=lambda m: None)
+        run = train([rec], out, cfg, progress=False, log=lambda m: None, on_epoch=on_epoch)
     else:
         from edgetraj.scale.ddp_train import train_ddp
 
-        run = train_ddp([rec], out, cfg, workers=workers, log=lambda m: None)
+        run = train_ddp([rec], out, cfg, workers=workers, log=lambda m: None,
+                        on_epoch=on_epoch)
     wall = time.perf_counter() - t0
     seconds = _epoch_seconds(out)
     steady = statistics.median(seconds[1:] if len(seconds) > 1 else seconds)
-    # the share of a core this process got (1 worker: all the training; DDP: the driver only)
-    cores = (time.process_time() - cpu0) / wall
-    return {"workers": workers, "wall_s": round(wall, 1), "driver_cores": round(cores, 2),
+    # epochs 2..E: the CPU the training processes used per train window (DDP: all ranks'),
+    # and the cores they got (CPU s per wall s); the driver sees a DDP epoch end up to
+    # POLL_S late, which blurs its wall time a little, not its CPU
+    (w1, c1), (w2, c2) = marks[min(marks)], marks[max(marks)]
+    epochs = max(marks) - min(marks)
+    cpu_per_window = (c2 - c1) / max(epochs, 1) / run["windows"]["train"]
+    return {"workers": workers, "wall_s": round(wall, 1),
+            "cpu_ms_per_window": round(1e3 * cpu_per_window, 1),
+            "cores_got": round((c2 - c1) / max(w2 - w1, 1e-9), 2),
             "epoch_s": [round(s, 2) for s in seconds], "steady_epoch_s": round(steady, 2),
             "windows_per_s": round(run["windows"]["train"] / steady, 1),
             "set_up_s": round(wall - sum(seconds), 1)}
@@ -101,17 +128,24 @@ def to_markdown(r: dict) -> str:
     lines = [f"CPU: {cpu['cpu']}, {cpu['cores']} cores; flags: {flags}", "",
              f"{r['frames']} frames, {r['train_windows']} train windows, batch "
              f"{r['batch_size']}, {r['epochs']} epochs, 1 torch thread per worker", "",
-             "| repeat | 1 worker windows/s | epoch s | cores it got | "
-             f"{w} workers windows/s | epoch s | ratio | Ray + workers' set-up s | "
-             "load before / after |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for i, (a, b) in enumerate(r["pairs"], 1):
-        lines.append(f"| {i} | {a['windows_per_s']} | {a['steady_epoch_s']} | "
-                     f"{a['driver_cores']} | "
-                     f"{b['windows_per_s']} | {b['steady_epoch_s']} | {b['ratio']} | "
-                     f"{b['set_up_s']} | {a['load_before']} / {b['load_after']} |")
+             "| repeat | workers | windows/s | epoch s | cores got | CPU ms per window | "
+             "ratio | set-up s (Ray, workers) | load before / after |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for i, pair in enumerate(r["pairs"], 1):
+        for x in pair:
+            lines.append(f"| {i} | {x['workers']} | {x['windows_per_s']} | "
+                         f"{x['steady_epoch_s']} | {x['cores_got']} | "
+                         f"{x['cpu_ms_per_window']} | {x.get('ratio', '')} | {x['set_up_s']} | "
+                         f"{x['load_before']} / {x['load_after']} |")
     d = r["duplication"]
+    eff = r["cpu_efficiency"]
     lines += ["", f"**ratio {w} workers / 1 (goal >= {GOAL_RATIO}): {r['ratio']}** (median "
               f"of the repeats)", "",
+              f"CPU per window, 1 worker / {w} workers' sum: {eff} (median). On a loaded "
+              f"machine {w} processes get more of the CPU than one, so the ratio above mixes "
+              f"that in; with {w} idle cores the ratio is at most {w} x {eff} = "
+              f"{round(w * eff, 2)} (the waits for the all-reduces use no CPU and come on top).",
+              "",
               f"Frames encoded per epoch: {d['frames_one_process']} by one process, "
               f"{d['frames_all_ranks']} by the {w} ranks together (each rank does "
               f"{d['encoder_work_per_rank']} of the one process's encoder work): the "
@@ -147,6 +181,8 @@ def main(argv=None) -> int:
                 pair.append(row | {"load_before": load0, "load_after": _load()})
                 print(f"repeat {i + 1}, {workers} worker(s): {row}", file=sys.stderr, flush=True)
             pair[1]["ratio"] = round(pair[1]["windows_per_s"] / pair[0]["windows_per_s"], 2)
+            pair[1]["cpu_efficiency"] = round(pair[0]["cpu_ms_per_window"]
+                                              / pair[1]["cpu_ms_per_window"], 3)
             pairs.append(pair)
         from edgetraj.config import load_config
         from edgetraj.data.dataset import load_dataset
@@ -156,6 +192,8 @@ def main(argv=None) -> int:
     result = {"frames": args.frames, "epochs": args.epochs, "batch_size": args.batch_size,
               "workers": args.workers, "train_windows": windows, "pairs": pairs,
               "ratio": round(statistics.median(p[1]["ratio"] for p in pairs), 2),
+              "cpu_efficiency": round(statistics.median(p[1]["cpu_efficiency"]
+                                                        for p in pairs), 3),
               "goal_ratio": GOAL_RATIO, "duplication": dup, "machine": _cpu(),
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     md = to_markdown(result)
