@@ -170,6 +170,48 @@ def test_a_global_batch_on_two_ranks_has_one_ranks_gradient(synthetic_recording,
     assert not bad, bad
 
 
+def test_synced_batchnorm_is_batchnorm_on_one_rank(tmp_path):
+    """Output, input and parameter gradients and running statistics against torch's own
+    BatchNorm2d, in float64 (to rounding), channels-last as in the encoder; and a sample
+    weighted 2 counts as that sample twice."""
+    import torch
+    import torch.distributed as dist
+    from torch import nn
+
+    from edgetraj.train.ddp import SyncedBatchNorm2d, _FrameWeights
+
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'pg'}", rank=0,
+                            world_size=1)
+    try:
+        gen = torch.Generator().manual_seed(0)
+        x = (torch.randn(6, 8, 5, 7, generator=gen, dtype=torch.float64) * 3 + 1)
+        dy = torch.randn(6, 8, 5, 7, generator=gen, dtype=torch.float64)
+
+        def run(inputs, grads, weights):
+            bn = nn.BatchNorm2d(8).double()
+            with torch.no_grad():
+                bn.weight.uniform_(0.5, 1.5, generator=torch.Generator().manual_seed(1))
+                bn.bias.uniform_(-1, 1, generator=torch.Generator().manual_seed(2))
+            if weights is not None:
+                bn.__class__ = SyncedBatchNorm2d
+                bn.frame_weights = _FrameWeights(weights)
+            xi = inputs.contiguous(memory_format=torch.channels_last).requires_grad_()
+            (bn(xi) * grads).sum().backward()
+            return xi.grad, bn.weight.grad, bn.bias.grad, bn.running_mean, bn.running_var
+
+        for a, b in zip(run(x, dy, None), run(x, dy, torch.ones(6, dtype=torch.float64)),
+                        strict=True):
+            torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12)
+        # sample 0 twice, unweighted, against once with weight 2 (the y of both copies)
+        twice = run(torch.cat([x[:1], x]), torch.cat([dy[:1], dy]), None)
+        weighted = run(x, dy + torch.cat([dy[:1], torch.zeros_like(dy[1:])]),
+                       torch.tensor([2.0, 1, 1, 1, 1, 1], dtype=torch.float64))
+        for a, b in zip(twice[1:], weighted[1:], strict=True):
+            torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12)
+    finally:
+        dist.destroy_process_group()
+
+
 def _train_args(rec, out, *extra):
     return ["train", "--data", str(rec), "--out", str(out), "--quiet", *extra]
 

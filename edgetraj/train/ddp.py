@@ -9,8 +9,7 @@ at the same seed and global batch the averaged gradient is the one process's:
   mean of the ranks' gradients is the gradient of the global batch's mean loss, also for a
   last batch that does not split evenly and for stop-weighted windows;
 - BatchNorm in training mode normalises with the global batch's statistics
-  (`SyncedBatchNorm2d`: two differentiable all-reduces per layer, since torch's own
-  SyncBatchNorm runs on GPUs only). A frame that windows on two ranks share is encoded on
+  (`SyncedBatchNorm2d`: torch's own SyncBatchNorm runs on GPUs only). A frame that windows on two ranks share is encoded on
   both and weighted 1/(ranks holding it), so the statistics are those of the one process's
   unique frames;
 - dropout cannot match: each rank draws masks for its own frames. In DDP mode torch's
@@ -26,7 +25,6 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.distributed.nn.functional import all_reduce as differentiable_all_reduce
 
 
 @dataclass
@@ -45,21 +43,72 @@ class SyncedBatchNorm2d(nn.BatchNorm2d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training:
             return super().forward(x)
-        w = self.frame_weights.weights.to(x.dtype).view(-1, 1, 1, 1)
-        count = w.sum() * x.shape[2] * x.shape[3]
-        # two passes (mean, then squared deviations): E[x^2] - E[x]^2 loses digits
-        total = differentiable_all_reduce(torch.cat([(x * w).sum((0, 2, 3)), count.view(1)]))
-        n = total[-1]
-        mean = total[:-1] / n
-        centred = x - mean.view(1, -1, 1, 1)
-        var = differentiable_all_reduce((centred * centred * w).sum((0, 2, 3))) / n
+        w = self.frame_weights.weights.to(x.dtype)
+        y, mean, var, n = _SyncedBatchNorm.apply(x, self.weight, self.bias, w, self.eps)
         with torch.no_grad():
             m = self.momentum
-            self.running_mean.mul_(1 - m).add_(mean.detach(), alpha=m)
-            self.running_var.mul_(1 - m).add_(var.detach() * (n / (n - 1)), alpha=m)
+            self.running_mean.mul_(1 - m).add_(mean, alpha=m)
+            self.running_var.mul_(1 - m).add_(var * (n / (n - 1)), alpha=m)
             self.num_batches_tracked.add_(1)
-        scale = self.weight / torch.sqrt(var + self.eps)
-        return centred * scale.view(1, -1, 1, 1) + self.bias.view(1, -1, 1, 1)
+        return y
+
+
+class _SyncedBatchNorm(torch.autograd.Function):
+    """Batch normalisation of x (N, C, H, W) with the statistics of all ranks' samples, sample
+    n weighted w[n]: torch's fused kernels where they exist on CPU, one all-reduce of 2C + 1
+    numbers in the forward and one of 2C in the backward (what torch's own SyncBatchNorm
+    does on GPUs). The backward is BatchNorm's with the sums over all ranks:
+    dx = g*invstd*(dy - w/n*(sum(dy) + xhat*sum(dy*xhat)))."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, w, eps):
+        hw = x.shape[2] * x.shape[3]
+        # per sample and channel (centred: no E[x^2] - E[x]^2 cancellation; var_mean's
+        # Welford kernel is ~5x slower here), then the law of total variance
+        xp = _pixels(x)
+        mean_s = xp.mean(1, keepdim=True)
+        centred = xp - mean_s
+        var_s, mean_s = (centred * centred).mean(1), mean_s[:, 0]  # (N, C)
+        wc = w[:, None]
+        sums = torch.cat([(wc * mean_s).sum(0), (w.sum() * hw).view(1)])
+        dist.all_reduce(sums)
+        n = sums[-1]
+        mean = sums[:-1] * hw / n
+        spread = (wc * (var_s + (mean_s - mean) ** 2)).sum(0) * hw
+        dist.all_reduce(spread)
+        var = spread / n
+        y = torch.nn.functional.batch_norm(x, mean, var, weight, bias, False, 0.0, eps)
+        invstd = torch.rsqrt(var + eps)
+        ctx.save_for_backward(x, weight, mean, invstd, w, n)
+        ctx.mark_non_differentiable(mean, var, n)
+        return y, mean, var, n
+
+    @staticmethod
+    def backward(ctx, dy, _mean, _var, _n):
+        x, weight, mean, invstd, w, n = ctx.saved_tensors
+        dy_p = _pixels(dy)
+        sum_dy = dy_p.sum((0, 1))
+        sum_dy_xhat = ((dy_p * _pixels(x)).sum((0, 1)) - mean * sum_dy) * invstd
+        grads = torch.cat([sum_dy, sum_dy_xhat])
+        d_weight, d_bias = sum_dy_xhat.clone(), sum_dy.clone()  # this rank's (DDP sums them)
+        dist.all_reduce(grads)
+        g1, g2 = grads.chunk(2)
+        a = weight * invstd
+        c = a * invstd * g2 / n                  # the x term
+        b = a * g1 / n - c * mean                # the constant term
+        wn = w[:, None]
+        dx = dy * a.view(1, -1, 1, 1)
+        dx.addcmul_(x, (wn * c).view(*wn.shape[:1], -1, 1, 1), value=-1)
+        dx.sub_((wn * b).view(*wn.shape[:1], -1, 1, 1))
+        return dx, d_weight, d_bias, None, None
+
+
+def _pixels(x: torch.Tensor) -> torch.Tensor:
+    """(N, C, H, W) as (N, H*W, C), a view of a channels-last tensor (the encoder's: its input
+    is channels-last frames), so that the per-channel sums read memory in order (a sum
+    over dims 2, 3 of channels-last memory strides across it, ~8x slower here)."""
+    n, c = x.shape[:2]
+    return x.permute(0, 2, 3, 1).reshape(n, -1, c)
 
 
 class _SharedForward(nn.Module):
