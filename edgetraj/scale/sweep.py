@@ -183,9 +183,11 @@ def _fit(out: Path, settings: TrialSettings, meta: dict, resume: bool, log):
     stderr, so that stdout holds only the result (the CLI's --json)."""
     tune, ASHAScheduler, _ = _import_tune()
     # a DDP trial's training reserves its workers' CPUs itself (Ray Train): the trial's own
-    # process takes none, or its trainer could never be placed beside it
-    cpu = meta["cpus_per_trial"] if settings.workers == 1 else 0
-    trainable = tune.with_resources(_trainable(settings, str(out / TRIALS_DIR)), {"cpu": cpu})
+    # process takes none, or its trainer could never be placed beside it (Tune wants some
+    # resource in a request: 1 MiB of memory)
+    resources = ({"cpu": meta["cpus_per_trial"]} if settings.workers == 1
+                 else {"cpu": 0, "memory": 1024**2})
+    trainable = tune.with_resources(_trainable(settings, str(out / TRIALS_DIR)), resources)
     path = out / TUNE_DIR
     if resume and tune.Tuner.can_restore(str(path)):
         tuner = tune.Tuner.restore(str(path), trainable=trainable, resume_unfinished=True,
