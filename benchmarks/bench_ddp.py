@@ -1,6 +1,6 @@
 """Data-parallel training: 2 workers (`train --workers 2`, Ray Train DDP) vs 1, same run.
 
-    .venv/bin/python benchmarks/bench_ddp.py [--frames 300] [--epochs 3] [--repeats 2]
+    .venv/bin/python benchmarks/bench_ddp.py [--frames 600] [--epochs 4] [--repeats 2]
                                              [--workers 2] [--json OUT.json] [--md OUT.md]
 
 The default model and input size (128x96) at the default global batch (50), 1 torch thread
@@ -9,7 +9,9 @@ trains the plain single-process loop (what `--workers 1` runs) and then `--worke
 workers on an embedded Ray, alternately, so both see the same machine load. Throughput is
 train windows per second of epoch time (an epoch's training and its validation, from
 metrics.csv), the first epoch left out as warm-up; the ratio is the goal (>= 1.6x with 2
-workers). Ray's start-up and the workers' set-up are reported on their own.
+workers). CPU per window (the training processes' CPU time over epochs 2..E-1, from /proc
+for the Ray workers) tells the parallel efficiency apart from the share of a loaded CPU
+each run got. Ray's start-up and the workers' set-up are reported on their own.
 
 What else limits the ratio is printed beside it: the frames that both ranks of a batch
 encode (windows share frames, and a rank encodes every frame its windows use), and the load
@@ -89,11 +91,12 @@ def _one(rec: Path, out: Path, overrides: list[str], workers: int) -> dict:
     wall = time.perf_counter() - t0
     seconds = _epoch_seconds(out)
     steady = statistics.median(seconds[1:] if len(seconds) > 1 else seconds)
-    # epochs 2..E: the CPU the training processes used per train window (DDP: all ranks'),
-    # and the cores they got (CPU s per wall s); the driver sees a DDP epoch end up to
-    # POLL_S late, which blurs its wall time a little, not its CPU
-    (w1, c1), (w2, c2) = marks[min(marks)], marks[max(marks)]
-    epochs = max(marks) - min(marks)
+    # epochs 2..E-1: the CPU the training processes used per train window (DDP: all
+    # ranks'), and the cores they got (CPU s per wall s). Not epoch E: the driver sees a DDP
+    # epoch end up to POLL_S late, after the last one the workers may be gone
+    last = max(marks) - 1 if len(marks) > 2 else max(marks)
+    (w1, c1), (w2, c2) = marks[min(marks)], marks[last]
+    epochs = last - min(marks)
     cpu_per_window = (c2 - c1) / max(epochs, 1) / run["windows"]["train"]
     return {"workers": workers, "wall_s": round(wall, 1),
             "cpu_ms_per_window": round(1e3 * cpu_per_window, 1),
@@ -117,8 +120,7 @@ def duplicated_frames(rec: Path, overrides: list[str], workers: int) -> dict:
         one += len(np.unique(tr.frame_idx[idx]))
         ranks += sum(len(np.unique(tr.frame_idx[s])) for s in np.array_split(idx, workers))
     return {"frames_one_process": one, "frames_all_ranks": ranks,
-            "encoder_work_per_rank": round(ranks / workers / one, 3),
-            "ratio_bound": round(one * workers / ranks, 2)}
+            "encoder_work_per_rank": round(ranks / workers / one, 3)}
 
 
 def to_markdown(r: dict) -> str:
@@ -147,16 +149,16 @@ def to_markdown(r: dict) -> str:
               f"{round(w * eff, 2)} (the waits for the all-reduces use no CPU and come on top).",
               "",
               f"Frames encoded per epoch: {d['frames_one_process']} by one process, "
-              f"{d['frames_all_ranks']} by the {w} ranks together (each rank does "
-              f"{d['encoder_work_per_rank']} of the one process's encoder work): the "
-              f"encoder alone bounds the ratio at {d['ratio_bound']}."]
+              f"{d['frames_all_ranks']} by the {w} ranks together (a frame that windows on "
+              f"two ranks use is encoded on both; each rank encodes "
+              f"{d['encoder_work_per_rank']} of the one process's frames)."]
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--epochs", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=600)
+    ap.add_argument("--epochs", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--batch-size", type=int, default=50)
