@@ -82,26 +82,84 @@ def test_the_run_folder_is_the_single_process_format(one_and_two):
     assert type(model.encoder.stem_act[0]).__name__ == "BatchNorm2d"
 
 
-def test_stopped_and_resumed_equals_uninterrupted(synthetic_recording, tmp_path):
-    """Dropout on (a mask per rank, seeded per epoch); the driver is interrupted after epoch
-    1, which shuts Ray down with the workers in epoch 2; --resume finishes the run."""
-    extra = ("train.threads=1", "train.epochs=3")
-    full, part = tmp_path / "full", tmp_path / "part"
-    train_ddp([synthetic_recording], full, tiny_config(*extra), workers=2, log=lambda m: None)
+# dropout on: a mask per rank, seeded per (seed, epoch, rank)
+WITH_DROPOUT = ("train.threads=1", "train.epochs=3")
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(synthetic_recording, tmp_path_factory):
+    full = tmp_path_factory.mktemp("ddp_full") / "full"
+    train_ddp([synthetic_recording], full, tiny_config(*WITH_DROPOUT), workers=2,
+              log=lambda m: None)
+    return full
+
+
+def _same_run(part, full):
+    assert _metrics(part) == _metrics(full)
+    for name in ("model.safetensors", "last.safetensors", "optimizer.safetensors"):
+        assert (part / name).read_bytes() == (full / name).read_bytes(), name
+
+
+def test_stopped_and_resumed_equals_uninterrupted(synthetic_recording, uninterrupted,
+                                                  tmp_path):
+    """The driver is interrupted after epoch 1, which shuts Ray down with the workers in
+    epoch 2; --resume finishes the run."""
+    part = tmp_path / "part"
 
     def stop(row):
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        train_ddp([synthetic_recording], part, tiny_config(*extra), workers=2,
+        train_ddp([synthetic_recording], part, tiny_config(*WITH_DROPOUT), workers=2,
                   log=lambda m: None, on_epoch=stop)
     stopped_at = json.loads((part / "state.json").read_text())["epoch"]
     assert stopped_at < 3
-    train_ddp([synthetic_recording], part, tiny_config(*extra), workers=2, resume=True,
-              log=lambda m: None)
-    assert _metrics(part) == _metrics(full)
-    for name in ("model.safetensors", "last.safetensors", "optimizer.safetensors"):
-        assert (part / name).read_bytes() == (full / name).read_bytes(), name
+    train_ddp([synthetic_recording], part, tiny_config(*WITH_DROPOUT), workers=2,
+              resume=True, log=lambda m: None)
+    _same_run(part, uninterrupted)
+
+
+def _our_train_workers() -> list[int]:
+    """Ray Train worker processes that descend from this process (its embedded Ray's)."""
+    def parent(pid: int) -> int:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+
+    found = []
+    for name in filter(str.isdigit, os.listdir("/proc")):
+        pid = int(name)
+        try:
+            if not Path(f"/proc/{pid}/cmdline").read_bytes().startswith(b"ray::RayTrainWorker"):
+                continue
+            p = pid
+            while p > 1 and p != os.getpid():
+                p = parent(p)
+        except OSError:
+            continue
+        if p == os.getpid():
+            found.append(pid)
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="needs /proc")
+def test_a_lost_worker_restarts_the_group_which_resumes(synthetic_recording, uninterrupted,
+                                                        tmp_path):
+    """SIGKILL of one rank after epoch 1: Ray Train restarts the worker group, which resumes
+    from the run folder's last epoch; the run ends as the uninterrupted one."""
+    import signal
+
+    part, killed = tmp_path / "part", []
+
+    def kill_once(row):
+        if not killed:
+            pids = _our_train_workers()
+            assert len(pids) == 2, pids
+            os.kill(pids[0], signal.SIGKILL)
+            killed.append(pids[0])
+
+    train_ddp([synthetic_recording], part, tiny_config(*WITH_DROPOUT), workers=2,
+              log=lambda m: None, on_epoch=kill_once)
+    assert killed
+    _same_run(part, uninterrupted)
 
 
 # One global batch's gradient through edgetraj.train.ddp on `world` gloo ranks started by

@@ -25,17 +25,18 @@ from edgetraj.config import Config, validate
 from edgetraj.errors import EdgetrajError
 
 DDP_HINT = "pip install 'edgetraj[ddp]'"
+MAX_RESTARTS = 2  # of the worker group after a worker died (as simulate_many's retries)
 POLL_S = 0.5
 
 
 def _import_trainer(workers: int):
     try:
-        from ray.train import RunConfig, ScalingConfig
+        from ray.train import FailureConfig, RunConfig, ScalingConfig
         from ray.train.torch import TorchConfig, TorchTrainer
     except ImportError:
         raise EdgetrajError(f"train --workers {workers} needs the ddp extra (Ray Train): "
                             f"{DDP_HINT}") from None
-    return TorchTrainer, TorchConfig, ScalingConfig, RunConfig
+    return TorchTrainer, TorchConfig, ScalingConfig, RunConfig, FailureConfig
 
 
 def train_ddp(data_paths, out: str | Path, cfg: Config, workers: int = 2,
@@ -45,18 +46,22 @@ def train_ddp(data_paths, out: str | Path, cfg: Config, workers: int = 2,
     arguments and run folder (run.json also records `workers`). Returns run.json."""
     from edgetraj.data.dataset import load_dataset
     from edgetraj.scale.session import ray_session
+    from edgetraj.train.loop import trainable_splits
     from edgetraj.train.run_folder import open_run_folder
 
     if workers < 2:
         raise EdgetrajError(f"--workers {workers}: data-parallel training needs 2 or more "
                             "(1 is train() itself)")
-    trainer_cls, torch_config, scaling_config, run_config = _import_trainer(workers)
+    trainer_cls, torch_config, scaling_config, run_config, failure_config = \
+        _import_trainer(workers)
     if workers > cfg.train.batch_size:
         raise EdgetrajError(f"--workers {workers}: more than train.batch_size "
                             f"({cfg.train.batch_size}): every worker needs windows of each batch")
-    # the user's mistakes in one line before Ray starts; this also builds the frame store
-    # entries once, which the workers then open
-    load_dataset(list(data_paths), cfg.data, progress=False, mine=list(mine))
+    # the user's mistakes in one line before Ray starts (a worker that failed on one would
+    # be restarted for nothing); this also builds the frame store entries once, which the
+    # workers then open
+    trainable_splits(load_dataset(list(data_paths), cfg.data, progress=False,
+                                  mine=list(mine)), cfg)
     folder, cfg = open_run_folder(Path(out), cfg, resume, log)
     # Ray starts its workers at nice 15 (RayConfig worker_niceness): on a shared machine the
     # training ranks then get what nice-0 jobs leave, where one process trains at nice 0.
@@ -73,12 +78,13 @@ def train_ddp(data_paths, out: str | Path, cfg: Config, workers: int = 2,
             trainer = trainer_cls(
                 _worker_loop,
                 train_loop_config={"data": [str(p) for p in data_paths], "mine": list(mine),
-                                   "cfg": cfg.to_dict(), "out": str(folder.path),
-                                   "resuming": folder.resuming},
+                                   "cfg": cfg.to_dict(), "out": str(folder.path)},
                 torch_config=torch_config(backend="gloo"),
                 scaling_config=scaling_config(num_workers=workers, use_gpu=False,
                                               resources_per_worker={"CPU": cfg.train.threads}),
-                run_config=run_config(name="train", storage_path=storage))
+                # a lost worker restarts the group, which resumes from the last epoch
+                run_config=run_config(name="train", storage_path=storage,
+                                      failure_config=failure_config(max_failures=MAX_RESTARTS)))
             _fit_and_follow(trainer, folder.path, log, on_epoch)
         return json.loads((folder.path / "run.json").read_text(encoding="utf-8"))
     except BaseException:
@@ -90,11 +96,14 @@ def _worker_loop(config: dict) -> None:
     """One rank (in a Ray Train worker, the process group started by TorchTrainer)."""
     from edgetraj.train.ddp import DataParallel
     from edgetraj.train.loop import train_in_folder
-    from edgetraj.train.run_folder import RunFolder
+    from edgetraj.train.run_folder import STATE, RunFolder
 
     cfg = Config.from_dict(config["cfg"])
     validate(cfg)
-    folder = RunFolder(Path(config["out"]), False, config["resuming"])
+    out = Path(config["out"])
+    # read here, not by the caller: a group restarted after a lost worker resumes the epochs
+    # the first one finished
+    folder = RunFolder(out, False, (out / STATE).is_file())
     train_in_folder(folder, config["data"], cfg, False, lambda m: None, config["mine"], None,
                     DataParallel.from_process_group())
 
@@ -153,12 +162,23 @@ def _new_rows(out: Path, last: int) -> list[dict]:
 
 
 def _user_error(e: BaseException) -> BaseException:
-    """A worker's EdgetrajError (or OSError) as itself, not Ray's wrapper of it; anything
-    else as it came (a bug keeps its traceback)."""
-    for failure in (getattr(e, "worker_failures", None) or {}).values():
+    """A worker's EdgetrajError (or OSError) as itself, not Ray's wrapper of it; workers
+    lost more often than the restarts allow (killed, out of memory, a node gone) as one
+    line; anything else as it came (a bug keeps its traceback)."""
+    from ray.exceptions import RayActorError
+
+    failures = list((getattr(e, "worker_failures", None) or {}).values())
+    for failure in failures:
         cause = failure
         while cause is not None and not isinstance(cause, EdgetrajError | OSError):
             cause = cause.__cause__
         if cause is not None:
             return cause
+    lost = [f for f in failures if isinstance(f, RayActorError)]
+    if lost:
+        from edgetraj.scale.session import describe_cause
+
+        return EdgetrajError(f"train: {len(lost)} worker(s) lost after {MAX_RESTARTS} restarts "
+                             f"({describe_cause(lost[0])}); the run folder keeps its last "
+                             "finished epoch: continue it with --resume")
     return e

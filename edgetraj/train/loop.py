@@ -191,12 +191,7 @@ def train_in_folder(folder: RunFolder, data_paths, cfg: Config, progress: bool, 
     writes = ddp is None or ddp.writes
     set_determinism(cfg.train.seed, cfg.train.threads)
     ds = load_dataset(data_paths, cfg.data, progress=progress, mine=mine)
-    tr, va = ds.split("train"), ds.split("val")
-    if len(tr) < 2 or len(va) < 1:
-        raise EdgetrajError(f"too few windows to train: {len(tr)} train, {len(va)} val "
-                            "(record more frames or lower data.n_past/horizon)")
-    for w in (tr, va):  # a NaN in would be a NaN loss out, and a run that learns nothing
-        check_finite(ds, w, odometry=cfg.model.odometry)
+    tr, va = trainable_splits(ds, cfg)
     model = build_model(cfg)
     _normalise_targets(model, tr, cfg)
     opt = make_optimizer(model, cfg)
@@ -252,6 +247,17 @@ def train_in_folder(folder: RunFolder, data_paths, cfg: Config, progress: bool, 
     if writes:
         write_json(out / "run.json", run)
     return run
+
+
+def trainable_splits(ds: Dataset, cfg: Config) -> tuple[Windows, Windows]:
+    """The train and val windows, or one line saying why they cannot be trained on."""
+    tr, va = ds.split("train"), ds.split("val")
+    if len(tr) < 2 or len(va) < 1:
+        raise EdgetrajError(f"too few windows to train: {len(tr)} train, {len(va)} val "
+                            "(record more frames or lower data.n_past/horizon)")
+    for w in (tr, va):  # a NaN in would be a NaN loss out, and a run that learns nothing
+        check_finite(ds, w, odometry=cfg.model.odometry)
+    return tr, va
 
 
 def _check_losses(epoch: int, train_loss: float, val_loss: float, ds: Dataset) -> None:
