@@ -124,6 +124,10 @@ class TrainConfig:
     # 1.10 m) that it lost overall; 1 = a plain shuffle of windows (shared frames within a
     # batch are still encoded once).
     window_group: int = 1
+    # Stop after the epoch in which the frames encoded in training (metrics.csv's
+    # encoder_passes, host-independent) reach this many: runs of different settings compared
+    # at equal cost (docs/results.md, "Window groups"). 0 = no budget (epochs and patience).
+    encoder_pass_budget: int = 0
 
 
 @dataclass
@@ -239,6 +243,7 @@ RANGES = {
     "train.stop_weight_from_epoch": (1, 100_000, True), "train.overshoot_weight": (0, 1e6, False),
     "train.seed": (0, 2**32 - 1, True), "train.threads": (1, 1024, True),
     "train.augment_shift_px": (0, 256, True), "train.window_group": (1, 10_000, True),
+    "train.encoder_pass_budget": (0, 10**15, True),
 }
 # Dropout is a probability: 1 would drop everything.
 _BELOW_HIGH = {"model.lstm_dropout", "model.fc_dropout"}

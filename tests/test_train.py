@@ -26,7 +26,7 @@ def _metrics(run):
 
 
 def _without_seconds(rows):
-    return [{k: v for k, v in r.items() if k != "seconds"} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("seconds", "elapsed_s")} for r in rows]
 
 
 def test_run_folder_has_everything_and_no_pickle(trained_run):

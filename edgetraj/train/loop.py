@@ -46,7 +46,10 @@ from edgetraj.train.run_folder import (
     rng_state,
 )
 
-METRICS_FIELDS = ("epoch", "train_loss", "val_loss", "val_ade_m", "lr", "seconds")
+# encoder_passes and elapsed_s count from the run's start (frames encoded in training, and
+# seconds): what a comparison at equal cost reads (docs/results.md, "Window groups")
+METRICS_FIELDS = ("epoch", "train_loss", "val_loss", "val_ade_m", "lr", "seconds",
+                  "encoder_passes", "elapsed_s")
 
 
 def set_determinism(seed: int, threads: int) -> None:
@@ -216,13 +219,14 @@ def _train(folder: RunFolder, data_paths, cfg: Config, progress: bool, log, mine
     for epoch in epochs:
         t0 = time.perf_counter()
         lr = epoch_lr(cfg, epoch)
-        train_loss = _train_epoch(model, opt, ds, tr, cfg, epoch, lr, rng, weights)
+        train_loss, passes = _train_epoch(model, opt, ds, tr, cfg, epoch, lr, rng, weights)
         val_loss, val_ade = _validate(model, ds, va, cfg.train.overshoot_weight, val_weights)
         _check_losses(epoch, train_loss, val_loss, ds)
+        seconds = time.perf_counter() - t0
         state.rows.append({
             "epoch": epoch, "train_loss": f"{train_loss:.6f}", "val_loss": f"{val_loss:.6f}",
-            "val_ade_m": f"{val_ade:.4f}", "lr": f"{lr:.3g}",
-            "seconds": f"{time.perf_counter() - t0:.2f}"})
+            "val_ade_m": f"{val_ade:.4f}", "lr": f"{lr:.3g}", "seconds": f"{seconds:.2f}",
+            **_cumulative_cost(state.rows, passes, seconds)})
         _end_epoch(out, model, opt, state, epoch,
                    val_ade if cfg.train.select == "val_ade" else val_loss,
                    {"rng": rng_state(rng), "data": data_identity(ds.sources)})
@@ -236,11 +240,22 @@ def _train(folder: RunFolder, data_paths, cfg: Config, progress: bool, log, mine
         if state.stale >= cfg.train.patience:
             log(f"early stop at epoch {epoch}: no val improvement for {state.stale} epochs")
             break
+        if 0 < cfg.train.encoder_pass_budget <= int(state.rows[-1]["encoder_passes"]):
+            log(f"stop at epoch {epoch}: encoder pass budget reached")
+            break
     run |= {"best_epoch": state.best_epoch, "selected_on": cfg.train.select,
             "best_" + cfg.train.select: state.best_val,
             "epochs_run": int(state.rows[-1]["epoch"]) if state.rows else 0}
     write_json(out / "run.json", run)
     return run
+
+
+def _cumulative_cost(rows: list[dict], passes: int, seconds: float) -> dict:
+    """This epoch's encoder passes and seconds added to the previous row's totals (0 for a
+    run folder written before the columns came in)."""
+    last = rows[-1] if rows else {}
+    return {"encoder_passes": str(int(last.get("encoder_passes") or 0) + passes),
+            "elapsed_s": f"{float(last.get('elapsed_s') or 0) + seconds:.2f}"}
 
 
 def _check_losses(epoch: int, train_loss: float, val_loss: float, ds: Dataset) -> None:
@@ -312,12 +327,13 @@ def _epoch_range(start: int, epochs: int, progress: bool):
 
 def _train_epoch(model: TrajectoryNet, opt, ds: Dataset, tr: Windows, cfg: Config, epoch: int,
                  lr: float, rng: np.random.Generator, weights: np.ndarray) -> float:
-    """One pass over the train split at learning rate `lr`; the mean loss per window."""
+    """One pass over the train split at learning rate `lr`: (the mean loss per window, the
+    frames the encoder ran on)."""
     for group in opt.param_groups:
         group["lr"] = lr
     stop_weighted = cfg.train.stop_weight != 1.0 and epoch >= cfg.train.stop_weight_from_epoch
     model.train()
-    total, count = 0.0, 0
+    total, count, passes = 0.0, 0, 0
     for idx in _epoch_batches(tr, cfg, rng):
         if len(idx) < 2:
             continue  # BatchNorm needs more than one sample
@@ -330,7 +346,8 @@ def _train_epoch(model: TrajectoryNet, opt, ds: Dataset, tr: Windows, cfg: Confi
         opt.step()
         total += loss.item() * len(idx)
         count += len(idx)
-    return total / max(count, 1)
+        passes += len(frames)
+    return total / max(count, 1), passes
 
 
 def batch_loss(model: TrajectoryNet, out_n, target, overshoot_weight: float = 1.0,
