@@ -47,7 +47,10 @@ from edgetraj.train.run_folder import (
     rng_state,
 )
 
-METRICS_FIELDS = ("epoch", "train_loss", "val_loss", "val_ade_m", "lr", "seconds")
+# encoder_passes and elapsed_s count from the run's start (frames encoded in training, and
+# seconds): what a comparison at equal cost reads (docs/results.md, "Window groups")
+METRICS_FIELDS = ("epoch", "train_loss", "val_loss", "val_ade_m", "lr", "seconds",
+                  "encoder_passes", "elapsed_s")
 
 
 def set_determinism(seed: int, threads: int) -> None:
@@ -220,14 +223,16 @@ def train_in_folder(folder: RunFolder, data_paths, cfg: Config, progress: bool, 
         lr = epoch_lr(cfg, epoch)
         if ddp is not None:
             ddp.seed_epoch(cfg.train.seed, epoch)
-        train_loss = _train_epoch(model, opt, ds, tr, cfg, epoch, lr, rng, weights, net, ddp)
+        train_loss, passes = _train_epoch(model, opt, ds, tr, cfg, epoch, lr, rng, weights, net,
+                                          ddp)
         val_loss, val_ade = _validate(model, ds, va, cfg.train.overshoot_weight, val_weights,
                                       ddp)
         _check_losses(epoch, train_loss, val_loss, ds)
+        seconds = time.perf_counter() - t0
         state.rows.append({
             "epoch": epoch, "train_loss": f"{train_loss:.6f}", "val_loss": f"{val_loss:.6f}",
-            "val_ade_m": f"{val_ade:.4f}", "lr": f"{lr:.3g}",
-            "seconds": f"{time.perf_counter() - t0:.2f}"})
+            "val_ade_m": f"{val_ade:.4f}", "lr": f"{lr:.3g}", "seconds": f"{seconds:.2f}",
+            **_cumulative_cost(state.rows, passes, seconds)})
         _end_epoch(out, model, opt, state, epoch,
                    val_ade if cfg.train.select == "val_ade" else val_loss,
                    {"rng": rng_state(rng), "data": data_identity(ds.sources)}, writes)
@@ -240,6 +245,9 @@ def train_in_folder(folder: RunFolder, data_paths, cfg: Config, progress: bool, 
                       "val_ade_m": val_ade, "lr": lr})
         if state.stale >= cfg.train.patience:
             log(f"early stop at epoch {epoch}: no val improvement for {state.stale} epochs")
+            break
+        if 0 < cfg.train.encoder_pass_budget <= int(state.rows[-1]["encoder_passes"]):
+            log(f"stop at epoch {epoch}: encoder pass budget reached")
             break
     run |= {"best_epoch": state.best_epoch, "selected_on": cfg.train.select,
             "best_" + cfg.train.select: state.best_val,
@@ -258,6 +266,14 @@ def trainable_splits(ds: Dataset, cfg: Config) -> tuple[Windows, Windows]:
     for w in (tr, va):  # a NaN in would be a NaN loss out, and a run that learns nothing
         check_finite(ds, w, odometry=cfg.model.odometry)
     return tr, va
+
+
+def _cumulative_cost(rows: list[dict], passes: int, seconds: float) -> dict:
+    """This epoch's encoder passes and seconds added to the previous row's totals (0 for a
+    run folder written before the columns came in)."""
+    last = rows[-1] if rows else {}
+    return {"encoder_passes": str(int(last.get("encoder_passes") or 0) + passes),
+            "elapsed_s": f"{float(last.get('elapsed_s') or 0) + seconds:.2f}"}
 
 
 def _check_losses(epoch: int, train_loss: float, val_loss: float, ds: Dataset) -> None:
@@ -329,14 +345,15 @@ def _epoch_range(start: int, epochs: int, progress: bool):
 
 def _train_epoch(model: TrajectoryNet, opt, ds: Dataset, tr: Windows, cfg: Config, epoch: int,
                  lr: float, rng: np.random.Generator, weights: np.ndarray, net=None,
-                 ddp: DataParallel | None = None) -> float:
-    """One pass over the train split at learning rate `lr`; the mean loss per window. With
-    `ddp`, `net` is the DDP module and this rank trains its shard of each global batch."""
+                 ddp: DataParallel | None = None) -> tuple[float, int]:
+    """One pass over the train split at learning rate `lr`: (the mean loss per window, the
+    frames the encoder ran on, summed over the ranks with `ddp`). With `ddp`, `net` is the
+    DDP module and this rank trains its shard of each global batch."""
     for group in opt.param_groups:
         group["lr"] = lr
     stop_weighted = cfg.train.stop_weight != 1.0 and epoch >= cfg.train.stop_weight_from_epoch
     model.train()
-    total, count = 0.0, 0
+    total, count, passes = 0.0, 0, 0
     for idx in _epoch_batches(tr, cfg, rng):
         if len(idx) < (2 if ddp is None else ddp.min_batch()):
             continue  # BatchNorm needs more than one sample
@@ -356,9 +373,11 @@ def _train_epoch(model: TrajectoryNet, opt, ds: Dataset, tr: Windows, cfg: Confi
         # with ddp: this rank's part of the global batch's mean loss, summed over the ranks below
         total += loss.item() * (len(idx) if ddp is None else scale / ddp.world * len(idx))
         count += len(idx)
+        passes += len(frames)
     if ddp is not None:
-        total = ddp.sum([total])[0]
-    return total / max(count, 1)
+        total, passes = ddp.sum([total, float(passes)])
+        passes = int(round(passes))
+    return total / max(count, 1), passes
 
 
 def batch_loss(model: TrajectoryNet, out_n, target, overshoot_weight: float = 1.0,
