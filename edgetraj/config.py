@@ -68,6 +68,10 @@ class ModelConfig:
     # car stays put) and the correction is off; 0 disables. The correction otherwise
     # predicts creep while standing (docs/results.md, "Predict standstill at standstill").
     standstill_speed: float = 0.0
+    # The encoder's stem: "single" sees one frame (the paper's); "pair" the frame and the
+    # one before it stacked on channels, so the first conv can see the scene shift between
+    # them, i.e. speed (issue 22; a window then reads n_past + 1 frames, train/model.py).
+    stem: str = "single"
 
 
 @dataclass
@@ -267,6 +271,7 @@ def validate(cfg: Config) -> None:
          "data.split must be three positive fractions summing to 1"),
         (len(m.conv_channels) == len(m.conv_strides), "model.conv_channels and conv_strides differ in length"),
         (m.prior in ("none", "ctrv", "cca"), "model.prior must be none, ctrv or cca"),
+        (m.stem in ("single", "pair"), "model.stem must be single or pair"),
         (m.prior == "none" or m.odometry, f"model.prior = {m.prior} needs model.odometry = true"),
         (m.prior != "cca" or d.n_past >= 2, "model.prior = cca needs data.n_past >= 2 (two "
          "speeds give the acceleration)"),

@@ -48,6 +48,24 @@ class Dataset:
     def split(self, name: str) -> Windows:
         return self.windows.select(self.windows.split == SPLIT_NAMES[name])
 
+    def previous(self, frames: np.ndarray) -> np.ndarray:
+        """Each frame's predecessor in its recording (a recording's first row: itself), the
+        pair stem's second input (model.stem = "pair", edgetraj/train/model.py)."""
+        if any(s.get("mined") for s in self.sources):
+            raise EdgetrajError("--mine: a mined drive keeps only some rows, so the frame "
+                                "before each is missing; model.stem = pair cannot mine")
+        starts = np.cumsum([0] + [s["frames"] for s in self.sources])[:-1]
+        frames = np.asarray(frames)
+        return np.where(np.isin(frames, starts), frames, frames - 1)
+
+    def window_rows(self, w: Windows, idx, stem_frames: int = 1) -> np.ndarray:
+        """Rows of `frames` that windows w[idx] read, oldest first (B, n): with the pair
+        stem (`stem_frames` 2) the first frame's predecessor before them (B, n + 1)."""
+        rows = w.frame_idx[idx]
+        if stem_frames == 1:
+            return rows
+        return np.concatenate([self.previous(rows[:, :1]), rows], axis=1)
+
     def locate(self, frame: int) -> str:
         """`TABLE row R` for index `frame` into `frames` (for messages)."""
         start = 0

@@ -24,10 +24,12 @@ from edgetraj.runtime.model_spec import (
     FRAME,
     FRAMES,
     ODOMETRY,
+    PREVIOUS_FRAME,
     STATE_C,
     STATE_H,
     input_names,
     output_names,
+    stem_frames,
     step_odometry_frames,
 )
 
@@ -59,9 +61,15 @@ class ExportData:
     def odometry(self) -> bool:
         return bool(self.cfg.model.odometry)
 
+    @property
+    def stem_frames(self) -> int:
+        return stem_frames(self.cfg.to_dict())
+
     def feeds(self, windows, idx) -> Feeds:
-        """The window model's feeds for windows[idx]: frames [+ odometry]."""
-        feeds = {FRAMES: np.ascontiguousarray(self.ds.frames[windows.frame_idx[idx]])}
+        """The window model's feeds for windows[idx]: frames (n + 1 for the pair stem)
+        [+ odometry]."""
+        rows = self.ds.window_rows(windows, idx, self.stem_frames)
+        feeds = {FRAMES: np.ascontiguousarray(self.ds.frames[rows])}
         if self.odometry:
             feeds[ODOMETRY] = np.ascontiguousarray(windows.odometry[idx])
         return feeds
@@ -151,33 +159,37 @@ def build_artefacts(data: ExportData, device=None) -> list[Artefact]:
     from edgetraj.export.torch_wrappers import export_modules
 
     modules = export_modules(data.net, data.cfg)
-    n, odo = data.n, data.odometry
+    n, odo, sf = data.n, data.odometry, data.stem_frames
     frames_odo = [FRAMES] + ([ODOMETRY] if odo else [])
     ex = data.feeds(data.train_w, np.arange(min(EXPORT_BATCH, len(data.train_w))))
     if len(ex[FRAMES]) < EXPORT_BATCH:  # one training window: repeat it
         ex = {k: np.concatenate([v] * EXPORT_BATCH) for k, v in ex.items()}
     args = tuple(torch.from_numpy(ex[k]) for k in frames_odo)
+    # one window's frames as the encoder's inputs: (frame,) or (frame, previous frame)
+    enc_example = (args[0][0, sf - 1:],) + ((args[0][0, :-1],) if sf == 2 else ())
     with torch.no_grad():
-        feats = modules.encoder(args[0].reshape(-1, *args[0].shape[2:]))
+        feats = modules.encoder(*(torch.from_numpy(v) for v in
+                                  encoder_feeds(ex[FRAMES], sf).values()))
     lstm = data.net.temporal.lstm
     zeros = torch.zeros(lstm.num_layers, n - 1, lstm.hidden_size)
     step_odo = step_odometry_frames(data.cfg.model.prior)
-    step_example = (args[0][0, :1], zeros, zeros) + (
+    step_example = tuple(f[:1] for f in enc_example) + (zeros, zeros) + (
         (torch.from_numpy(step_odometry(ex[ODOMETRY][0], n - 1, step_odo)),) if odo else ())
     state_shape = tuple(zeros.shape)
 
     def io(kind: str) -> dict:
-        return {"kind": kind, "inputs": input_names(kind, odo), "outputs": output_names(kind)}
+        return {"kind": kind, "inputs": input_names(kind, odo, sf),
+                "outputs": output_names(kind)}
 
     def steps(s: Sessions, feeds: Feeds, step: str = "step", **kw):
         return step_through_windows(s[step], feeds, n, state_shape, odometry_frames=step_odo,
-                                    **kw)
+                                    stem_frames=sf, **kw)
 
-    def encoder_frames(cal: Feeds) -> np.ndarray:
-        return cal[FRAMES].reshape(-1, *cal[FRAMES].shape[2:])
+    def encoder_frames(cal: Feeds) -> Feeds:
+        return encoder_feeds(cal[FRAMES], sf)
 
     def temporal_calibration(s: Sessions, cal: Feeds) -> Feeds:
-        feeds = {FEATURES: run_batches(s["encoder"], {FRAME: encoder_frames(cal)})
+        feeds = {FEATURES: run_batches(s["encoder"], encoder_frames(cal))
                  .reshape(len(cal[FRAMES]), n, -1)}
         return feeds | ({ODOMETRY: cal[ODOMETRY]} if odo else {})
 
@@ -189,16 +201,16 @@ def build_artefacts(data: ExportData, device=None) -> list[Artefact]:
                  accuracy_key="int8", streaming=False,
                  announce="quantizing the window model ({windows} calibration windows, "
                           "{calibration})"),
-        Artefact("encoder", module=modules.encoder, example=(args[0][0],), **io("encoder"),
+        Artefact("encoder", module=modules.encoder, example=enc_example, **io("encoder"),
                  parity=lambda c: {},  # checked as part of the pair, in the temporal row
-                 calibration=lambda s, cal: {FRAME: encoder_frames(cal)},
+                 calibration=lambda s, cal: encoder_frames(cal),
                  announce="quantizing the streaming encoder and temporal head"),
         Artefact("temporal", module=modules.temporal,
                  example=(feats.reshape(EXPORT_BATCH, n, -1),) + args[1:], **io("temporal"),
                  parity=against_window("streaming_vs_window_fp32_max_abs_m",
-                                       lambda s, feeds: chain(s, feeds, n)),
+                                       lambda s, feeds: chain(s, feeds, n, sf)),
                  calibration=temporal_calibration,
-                 trajectories=lambda s, feeds: chain(s, feeds, n),
+                 trajectories=lambda s, feeds: chain(s, feeds, n, sf),
                  accuracy_key="int8_streaming"),
         Artefact("step", module=modules.step, example=step_example, **io("step"),
                  dynamic_batch=False,
@@ -222,7 +234,7 @@ def npu_rows(data: ExportData, device, io, steps, encoder_frames) -> list[Artefa
     npu, tflite = npu_modules(data.net, data.cfg), TfliteBackend(device)
 
     def encoder_parity(c: Checks, s: Sessions) -> dict[str, float]:
-        frames = {FRAME: encoder_frames(data.feeds(data.test_w, data.parity_idx[3]))}
+        frames = encoder_frames(data.feeds(data.test_w, data.parity_idx[3]))
         ref, got = run_batches(c.fp32["encoder"], frames), run_batches(s["encoder.tflite"],
                                                                        frames)
         return {"tflite_encoder_vs_fp32_max_abs": float(np.max(np.abs(got - ref))),
@@ -236,7 +248,7 @@ def npu_rows(data: ExportData, device, io, steps, encoder_frames) -> list[Artefa
                  accuracy_key="tflite", gated=True, streaming=False,
                  announce=f"TFLite for {device.name}: converting the window model"),
         Artefact("encoder", module=npu.encoder, example=(), **io("encoder"), backend=tflite,
-                 calibration=lambda s, cal: {FRAME: encoder_frames(cal)}, parity=lambda c: {},
+                 calibration=lambda s, cal: encoder_frames(cal), parity=lambda c: {},
                  int8_parity=encoder_parity,
                  announce=f"TFLite for {device.name}: converting the encoder"),
         Artefact("step", module=npu.step, example=(), **io("step"), backend=tflite,
@@ -287,11 +299,20 @@ def run_batches(sess, feeds: Feeds, batch: int = 64) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros((0,), np.float32)
 
 
-def chain(s: Sessions, feeds: Feeds, n: int) -> np.ndarray:
+def encoder_feeds(frames: np.ndarray, stem_frames: int = 1) -> Feeds:
+    """The encoder's feeds for every feature of window frames (B, T, H, W, 3): each frame
+    (B n, H, W, 3), and for the pair stem (T = n + 1) each one's predecessor beside it."""
+    shape = frames.shape[2:]
+    if stem_frames == 1:
+        return {FRAME: frames.reshape(-1, *shape)}
+    return {FRAME: np.ascontiguousarray(frames[:, 1:]).reshape(-1, *shape),
+            PREVIOUS_FRAME: np.ascontiguousarray(frames[:, :-1]).reshape(-1, *shape)}
+
+
+def chain(s: Sessions, feeds: Feeds, n: int, stem_frames: int = 1) -> np.ndarray:
     """The streaming pair over whole windows: encoder on every frame, then the head."""
-    frames = feeds[FRAMES]
-    b = len(frames)
-    feats = run_batches(s["encoder"], {FRAME: frames.reshape(b * n, *frames.shape[2:])})
+    b = len(feeds[FRAMES])
+    feats = run_batches(s["encoder"], encoder_feeds(feeds[FRAMES], stem_frames))
     tfeeds = {FEATURES: feats.reshape(b, n, -1)}
     if ODOMETRY in feeds:
         tfeeds[ODOMETRY] = feeds[ODOMETRY]
@@ -307,16 +328,20 @@ def step_odometry(odo: np.ndarray, t: int, frames: int) -> np.ndarray:
 
 
 def step_through_windows(sess, feeds: Feeds, n: int, shape: tuple, calibration: bool = False,
-                         odometry_frames: int = 1):
+                         odometry_frames: int = 1, stem_frames: int = 1):
     """Each window through the step model from a zero state, frame by frame: the final
     trajectories (B, 2H); or, with `calibration`, the feeds of each window's last step
-    (its frame and the state the first n-1 frames left), for calibrating the INT8 step."""
+    (its frame and the state the first n-1 frames left), for calibrating the INT8 step.
+    The pair stem's window has n + 1 frames: step t reads frame t + 1 and frame t."""
     frames, odo = feeds[FRAMES], feeds.get(ODOMETRY)
+    pair = stem_frames == 2
     out, last = [], []
     for b in range(len(frames)):
         h = c = np.zeros(shape, np.float32)
         for t in range(n):
-            f = {FRAME: frames[b, t:t + 1], STATE_H: h, STATE_C: c}
+            f = {FRAME: frames[b, t + pair:t + pair + 1], STATE_H: h, STATE_C: c}
+            if pair:
+                f[PREVIOUS_FRAME] = frames[b, t:t + 1]
             if odo is not None:
                 f[ODOMETRY] = step_odometry(odo[b], t, odometry_frames)
             if calibration and t == n - 1:

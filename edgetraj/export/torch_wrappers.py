@@ -29,7 +29,7 @@ PRIOR_TINY_YAW_RATE = 1e-12
 
 class ExportModules(NamedTuple):
     window: nn.Module    # n frames (+ odometry) -> trajectory
-    encoder: nn.Module   # one frame -> feature
+    encoder: nn.Module   # one frame (and the one before, for the pair stem) -> feature
     temporal: nn.Module  # n features (+ odometry) -> trajectory
     step: nn.Module      # one frame + LSTM state (+ odometry) -> trajectory + next state
 
@@ -49,6 +49,7 @@ def export_modules(net, cfg) -> ExportModules:
                                                                 cfg.data.n_past))
 
 
+
 class Encoder(nn.Module):
     """The FrameEncoder with its k x k stride-k stem rewritten as a (k, 1) stride-(k, 1) conv
     over 3k channels of the frame viewed as (H, W/k, 3k), a free reshape of NHWC: the same
@@ -58,18 +59,22 @@ class Encoder(nn.Module):
     With the squeeze + flatten head it flattens in NHWC order (the first FC layer's input
     columns permuted to match): ORT runs the convs channels-last, so an NCHW flatten would
     cost a Transpose.
+
+    The pair stem takes the previous frame too, concatenated with the frame on the uint8
+    channels (a free Concat before the first conv, which then sees 6k channels).
     """
 
     def __init__(self, enc, height: int, width: int):
         super().__init__()
-        k, cout = enc.stem.kernel_size[0], enc.stem.out_channels
+        k, cout, cin = enc.stem.kernel_size[0], enc.stem.out_channels, enc.stem.in_channels
         if enc.stem.stride[0] != k or enc.stem.padding[0] != 0:
             raise RuntimeError("FrameEncoder.stem is expected to be a k x k stride-k "
                                "patchify conv")
-        self.patch = nn.Conv2d(3 * k, cout, (k, 1), (k, 1), bias=True)
-        with torch.no_grad():  # (cout, c, dy, dx) -> (cout, dx*3 + c, dy, 1)
+        self.pair, self.channels = enc.pair, cin
+        self.patch = nn.Conv2d(cin * k, cout, (k, 1), (k, 1), bias=True)
+        with torch.no_grad():  # (cout, c, dy, dx) -> (cout, dx*cin + c, dy, 1)
             self.patch.weight.copy_(enc.stem.weight.permute(0, 3, 1, 2)
-                                    .reshape(cout, k * 3, k, 1))
+                                    .reshape(cout, k * cin, k, 1))
             self.patch.bias.copy_(enc.stem.bias)
         self.stem_act, self.convs, self.pool, self.fc = enc.stem_act, enc.convs, enc.pool, enc.fc
         self.out_features = enc.out_features
@@ -81,9 +86,12 @@ class Encoder(nn.Module):
                 fc0.weight.copy_(fc0.weight.view(fc0.out_features, c, -1).transpose(1, 2)
                                  .reshape(fc0.out_features, -1))
 
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+    def forward(self, frames: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
         k = self.k
-        x = frames.reshape(-1, self.height, self.width // k, k * 3).permute(0, 3, 1, 2).float()
+        if self.pair:
+            frames = torch.cat([frames, previous], dim=-1)
+        x = frames.reshape(-1, self.height, self.width // k, k * self.channels) \
+            .permute(0, 3, 1, 2).float()
         x = self.convs(self.stem_act(self.patch(x)))
         if self.nhwc_flatten:  # squeeze conv + ReLU, flattened in NHWC order
             x = self.pool[1](self.pool[0](x)).permute(0, 2, 3, 1).flatten(1)
@@ -105,18 +113,21 @@ class Temporal(nn.Module):
 
 
 class Window(nn.Module):
-    """n frames -> metres. Reshapes with constant n/H/W/F and -1 for the batch, so the graph
-    has a truly dynamic batch and no Shape arithmetic."""
+    """n frames (n + 1 for the pair stem: the first one's predecessor first) -> metres.
+    Reshapes with constant n/H/W/F and -1 for the batch, so the graph has a truly dynamic
+    batch and no Shape arithmetic."""
 
     def __init__(self, encoder: Encoder, temporal: Temporal, n: int):
         super().__init__()
         self.encoder, self.head, self.n = encoder, temporal, n
 
     def forward(self, frames: torch.Tensor, odometry: torch.Tensor | None = None):
-        e = self.encoder
-        feats = self.encoder(frames.reshape(-1, e.height, e.width, 3)) \
-            .reshape(-1, self.n, e.out_features)
-        return self.head(feats, odometry)
+        e, shape = self.encoder, (-1, self.encoder.height, self.encoder.width, 3)
+        if e.pair:
+            feats = e(frames[:, 1:].reshape(shape), frames[:, :-1].reshape(shape))
+        else:
+            feats = e(frames.reshape(shape))
+        return self.head(feats.reshape(-1, self.n, e.out_features), odometry)
 
 
 def short_prior_(temporal) -> None:
@@ -208,6 +219,10 @@ class Step(nn.Module):
         self.register_buffer("zero", torch.zeros(lstm.num_layers, 1, lstm.hidden_size))
 
     def forward(self, frame, state_h, state_c, odometry=None):
+        return self.advance(self.encoder(frame), state_h, state_c, odometry)
+
+    def advance(self, x, state_h, state_c, odometry=None):
+        """The new frame's feature x (1, F) through the n runs and the head."""
         # odometry: the new frame's (1, 2); with the cca prior the previous frame's and the
         # new one's (1, 2, 2), since the acceleration needs two speeds. The cells take the
         # new frame's, the head's prior the (1, k, 2) sequence.
@@ -218,7 +233,6 @@ class Step(nn.Module):
                 seq = odometry[:, None]
             else:
                 new = odometry[:, -1]
-        x = self.encoder(frame)  # (1, F)
         if temporal.odometry:
             x = torch.cat([x, new], 1)
         h0, c0 = torch.cat([self.zero, state_h], 1), torch.cat([self.zero, state_c], 1)
@@ -232,8 +246,16 @@ class Step(nn.Module):
         return y, torch.stack(hs)[:, :n - 1], torch.stack(cs)[:, :n - 1]
 
 
+class PairStep(Step):
+    """The pair stem's step: the previous frame is an input too (the caller keeps it, as
+    the LSTM state), so the encoder still runs once per new frame."""
+
+    def forward(self, frame, previous_frame, state_h, state_c, odometry=None):
+        return self.advance(self.encoder(frame, previous_frame), state_h, state_c, odometry)
+
+
 def step_module(encoder: Encoder, temporal, n: int) -> Step:
-    return Step(encoder, temporal, n).eval()
+    return (PairStep if encoder.pair else Step)(encoder, temporal, n).eval()
 
 
 def torch_export(module, args: tuple, path: Path, input_names: list[str],

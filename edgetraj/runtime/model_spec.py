@@ -30,6 +30,7 @@ UNITS = "metres; ego frame at the last past frame: x forward, y left"
 # ---- the graphs' I/O names ----------------------------------------------------------------
 FRAMES = "frames"            # window: uint8 (batch, n, H, W, 3) RGB
 FRAME = "frame"              # encoder: uint8 (batch, H, W, 3); step: (1, H, W, 3)
+PREVIOUS_FRAME = "previous_frame"  # the pair stem's encoder and step: the frame before FRAME
 FEATURES = "features"        # temporal: float32 (batch, n, F), the encoder's cached outputs
 FEATURE = "feature"          # encoder: float32 (batch, F)
 ODOMETRY = "odometry"        # float32 [speed m/s, yaw rate rad/s] per frame, if the model uses it
@@ -50,9 +51,21 @@ LAYOUTS = {
 BATCH = "batch"  # a dynamic batch axis in `input_shapes`
 
 
-def input_names(kind: str, odometry: bool) -> list[str]:
-    """The graph inputs of a model of `kind`, in order (the encoder never takes odometry)."""
-    return list(INPUTS[kind]) + ([ODOMETRY] if odometry and kind != "encoder" else [])
+def input_names(kind: str, odometry: bool, stem_frames: int = 1) -> list[str]:
+    """The graph inputs of a model of `kind`, in order (the encoder never takes odometry);
+    with the pair stem (`stem_frames` 2) the encoder and step take the previous frame after
+    the frame."""
+    names = list(INPUTS[kind])
+    if stem_frames == 2 and kind in ("encoder", "step"):
+        names.insert(1, PREVIOUS_FRAME)
+    return names + ([ODOMETRY] if odometry and kind != "encoder" else [])
+
+
+def stem_frames(config: Mapping) -> int:
+    """Frames the encoder's stem reads per feature, from a run's config (model.stem): 1, or 2
+    for the pair stem (the frame and the one before). Files exported before the pair stem
+    have no model.stem: 1."""
+    return 2 if config.get("model", {}).get("stem", "single") == "pair" else 1
 
 
 def output_names(kind: str) -> list[str]:
@@ -100,7 +113,17 @@ class ModelSpec:
 
     @property
     def inputs(self) -> list[str]:
-        return input_names(self.kind, self.odometry)
+        return input_names(self.kind, self.odometry, self.stem_frames)
+
+    @property
+    def stem_frames(self) -> int:
+        """1, or 2 for the pair stem: each feature reads the frame and the one before."""
+        return stem_frames(self.config)
+
+    @property
+    def window_frames(self) -> int:
+        """Frames a window model takes: n_past, and one more before them for the pair stem."""
+        return self.n_past + self.stem_frames - 1
 
     @property
     def outputs(self) -> list[str]:
@@ -129,10 +152,10 @@ class ModelSpec:
         does not know."""
         n, h, w, f = self.n_past, self.image_height, self.image_width, self.feature_size
         shapes: dict[str, tuple] = {
-            "window": {FRAMES: (BATCH, n, h, w, 3), ODOMETRY: (BATCH, n, 2)},
-            "encoder": {FRAME: (BATCH, h, w, 3)},
+            "window": {FRAMES: (BATCH, self.window_frames, h, w, 3), ODOMETRY: (BATCH, n, 2)},
+            "encoder": {FRAME: (BATCH, h, w, 3), PREVIOUS_FRAME: (BATCH, h, w, 3)},
             "temporal": {FEATURES: (BATCH, n, f), ODOMETRY: (BATCH, n, 2)},
-            "step": {FRAME: (1, h, w, 3), STATE_H: self.state_shape or (None,) * 3,
+            "step": {FRAME: (1, h, w, 3), PREVIOUS_FRAME: (1, h, w, 3), STATE_H: self.state_shape or (None,) * 3,
                      STATE_C: self.state_shape or (None,) * 3,
                      ODOMETRY: (1, 2) if self.step_odometry_frames == 1 else (1, 2, 2)},
         }[self.kind]

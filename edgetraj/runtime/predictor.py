@@ -22,6 +22,11 @@ Mistakes fail loudly: a frame of the wrong size or channel count, a timestamp no
 previous one, a model without edgetraj metadata, an encoder and a head that do not belong
 together, missing odometry for a model that uses it.
 
+A pair-stem model (model.stem = "pair") reads each frame with the one before it: the
+predictor keeps the previous preprocessed frame (a stream's first frame is its own
+predecessor, as a recording's first row is in training), and its window model and
+`predict_window` take n_past + 1 frames.
+
 No torch here, ever: this is what the torch-free runtime image runs.
 """
 
@@ -43,6 +48,7 @@ from edgetraj.runtime.model_spec import (
     FRAMES,
     ODOMETRY,
     PREFIX,
+    PREVIOUS_FRAME,
     STATE_C,
     STATE_H,
     TRAJECTORY,
@@ -107,6 +113,8 @@ class Predictor:
         # the encoder's spec for a pair: it sees the frames (size, camera); the rest is shared
         self.spec = self.specs[0]
         self.n_past = self.spec.n_past
+        self.pair = self.spec.stem_frames == 2
+        self.window_frames = self.spec.window_frames  # frames predict_window takes
         self.horizon = self.spec.horizon
         self.dt = self.spec.dt
         self.offsets_s = np.asarray(self.spec.offsets_s, dtype=np.float64)
@@ -139,10 +147,14 @@ class Predictor:
 
     # -- model I/O ---------------------------------------------------------------------------
 
-    def _step(self, image: np.ndarray, odometry, state: tuple, previous=None) -> tuple:
+    def _step(self, image: np.ndarray, odometry, state: tuple, previous=None,
+              previous_image=None) -> tuple:
         """One step-model run: (trajectory (1, 2H), (state_h, state_c)). `odometry` is the
-        new frame's (1, 2); `previous` the frame before's (1, 2), if any."""
+        new frame's (1, 2); `previous` the frame before's (1, 2), if any; `previous_image`
+        the frame before (the pair stem's)."""
         feeds = {FRAME: image[None], STATE_H: state[0], STATE_C: state[1]}
+        if self.pair:
+            feeds[PREVIOUS_FRAME] = previous_image[None]
         if self.uses_odometry:
             if self.spec.step_odometry_frames == 2:
                 odometry = np.concatenate([odometry if previous is None else previous,
@@ -162,11 +174,14 @@ class Predictor:
         y = sess.run([TRAJECTORY], feeds)[0]
         return np.asarray(y, dtype=np.float32).reshape(len(x), self.horizon, 2)
 
-    def _encode(self, images: np.ndarray) -> np.ndarray:
+    def _encode(self, images: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
         enc = self.sessions[0]
         if isinstance(enc.get_inputs()[0].shape[0], int) and len(images) > 1:  # fixed batch
-            return np.concatenate([self._encode(im[None]) for im in images])
-        return np.asarray(enc.run([FEATURE], {FRAME: images})[0], np.float32)
+            return np.concatenate([self._encode(images[i:i + 1], None if previous is None
+                                                else previous[i:i + 1])
+                                   for i in range(len(images))])
+        feeds = {FRAME: images} | ({PREVIOUS_FRAME: previous} if self.pair else {})
+        return np.asarray(enc.run([FEATURE], feeds)[0], np.float32)
 
     # -- input checks ------------------------------------------------------------------------
 
@@ -211,33 +226,42 @@ class Predictor:
     # -- prediction --------------------------------------------------------------------------
 
     def predict_window(self, frames_bgr, odometry=None, timestamps=None) -> np.ndarray:
-        """n_past raw frames, oldest first -> (H, 2) future positions in metres, in the ego
-        frame of the last frame, at `offsets_s` after it. Stateless (the stream is untouched)."""
+        """n_past raw frames (window_frames = n_past + 1 for the pair stem: the first one's
+        predecessor first), oldest first -> (H, 2) future positions in metres, in the ego
+        frame of the last frame, at `offsets_s` after it. Stateless (the stream is untouched).
+        Odometry: n_past rows, the last n_past frames'."""
         frames_bgr = list(frames_bgr)
-        if len(frames_bgr) != self.n_past:
-            raise EdgetrajError(f"frames: this model takes {self.n_past} past frames, got "
+        nf = self.window_frames
+        if len(frames_bgr) != nf:
+            raise EdgetrajError(f"frames: this model takes {nf} past frames, got "
                                 f"{len(frames_bgr)}")
         if timestamps is not None:
-            if len(timestamps) != self.n_past:
-                raise EdgetrajError(f"timestamps: expected {self.n_past}, got {len(timestamps)}")
+            if len(timestamps) != nf:
+                raise EdgetrajError(f"timestamps: expected {nf}, got {len(timestamps)}")
             self._check_times(timestamps, "frame")
         images = np.stack([self.preprocess(f, f"frame {i}") for i, f in enumerate(frames_bgr)])
         odo = self._odometry(odometry, self.n_past, "odometry")
         odo = None if odo is None else odo[None]
         if self.kind == "window":
             return self._run_trajectory(self.sessions[0], FRAMES, images[None], odo)[0]
+        p = int(self.pair)  # images[k + p] is the frame of step k, images[k] its predecessor
         if self.kind == "step":  # n steps from a zero state: the stream's state is untouched
             state = self._zero_state()
             for k in range(self.n_past):
-                y, state = self._step(images[k], None if odo is None else odo[:, k], state,
-                                      None if odo is None or k == 0 else odo[:, k - 1])
+                y, state = self._step(images[k + p], None if odo is None else odo[:, k], state,
+                                      None if odo is None or k == 0 else odo[:, k - 1],
+                                      images[k])
             return np.asarray(y, np.float32).reshape(self.horizon, 2)
-        feats = self._encode(images)  # the encoder's batch axis takes the n frames at once
+        # the encoder's batch axis takes the n frames at once
+        feats = self._encode(images[p:], images[:-1] if p else None)
         return self._run_trajectory(self.sessions[1], FEATURES, feats[None], odo)[0]
 
     def reset(self) -> None:
         """Forget the stream (a new drive, or a gap the model must not bridge)."""
-        self._cache: deque = deque(maxlen=self.n_past)  # model inputs or encoder features
+        # model inputs (window_frames of them) or encoder features (n_past)
+        self._cache: deque = deque(maxlen=self.window_frames if self.kind == "window"
+                                   else self.n_past)
+        self._previous: np.ndarray | None = None  # the pair stem's previous model input
         self._odo: deque = deque(maxlen=self.n_past)
         self._prev_odo: np.ndarray | None = None  # the step model's previous odometry
         self._last_t: float | None = None
@@ -272,19 +296,26 @@ class Predictor:
         if timestamp is not None:
             self._last_t = float(timestamp)
         self._pushed += 1
+        # the pair stem's predecessor: the previous frame, or at a stream's start the frame
+        previous = image if self._previous is None else self._previous
+        if self.pair:
+            self._previous = image
         if self.kind == "step":
-            y, self._state = self._step(image, odo, self._state, self._prev_odo)
+            y, self._state = self._step(image, odo, self._state, self._prev_odo, previous)
             self._prev_odo = odo
             if self._pushed < self.n_past:
                 return None
             return np.asarray(y, np.float32).reshape(self.horizon, 2)
         if self.kind == "window":
+            if self.pair and not self._cache:
+                self._cache.append(previous)
             self._cache.append(image)
         else:
-            self._cache.append(self._encode(image[None])[0])
+            self._cache.append(self._encode(image[None], previous[None] if self.pair
+                                            else None)[0])
         if odo is not None:
             self._odo.append(odo[0])
-        if len(self._cache) < self.n_past:
+        if len(self._cache) < self._cache.maxlen:
             return None
         x = np.stack(self._cache)[None]
         odo_w = np.stack(self._odo)[None] if self.uses_odometry else None

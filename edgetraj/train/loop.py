@@ -56,11 +56,15 @@ def set_determinism(seed: int, threads: int) -> None:
 
 
 def batch_tensors(ds: Dataset, w: Windows, idx: np.ndarray, shift_px: int = 0,
-                  rng: np.random.Generator | None = None):
+                  rng: np.random.Generator | None = None, pair: bool = False):
     """The unique frames of windows `idx` (U, H, W, 3), each window's index into them (B, n),
-    odometry and flat targets. Frames shared by overlapping windows are decoded once."""
+    odometry and flat targets. Frames shared by overlapping windows are decoded once. With
+    `pair` (the pair stem) each unique frame comes with its predecessor on the channels
+    (U, H, W, 6), the pair encoder's input."""
     frame_ids, index = np.unique(w.frame_idx[idx], return_inverse=True)
     frames = ds.frames[frame_ids]
+    if pair:
+        frames = np.concatenate([frames, ds.frames[ds.previous(frame_ids)]], axis=-1)
     if shift_px and rng is not None:
         # one random translation per batch (frames of a window must move alike, and
         # windows share frames)
@@ -78,7 +82,7 @@ def predict(model: TrajectoryNet, ds: Dataset, w: Windows, batch_size: int = 100
     std, mean = model.target_std, model.target_mean
     for start in range(0, len(w), batch_size):
         idx = np.arange(start, min(start + batch_size, len(w)))
-        frames, index, odo, _ = batch_tensors(ds, w, idx)
+        frames, index, odo, _ = batch_tensors(ds, w, idx, pair=model.encoder.pair)
         out.append((model.forward_shared(frames, index, odo) * std + mean).numpy())
     if not out:
         return np.zeros((0, model.horizon, 2), np.float32)
@@ -321,7 +325,8 @@ def _train_epoch(model: TrajectoryNet, opt, ds: Dataset, tr: Windows, cfg: Confi
     for idx in _epoch_batches(tr, cfg, rng):
         if len(idx) < 2:
             continue  # BatchNorm needs more than one sample
-        frames, index, odo, target = batch_tensors(ds, tr, idx, cfg.train.augment_shift_px, rng)
+        frames, index, odo, target = batch_tensors(ds, tr, idx, cfg.train.augment_shift_px, rng,
+                                                   pair=model.encoder.pair)
         out_n = model.forward_shared(frames, index, odo)
         loss = batch_loss(model, out_n, target, cfg.train.overshoot_weight,
                           torch.from_numpy(weights[idx]) if stop_weighted else None)

@@ -9,6 +9,12 @@ Designed for an INT8 device (see docs/model.md and the export issue's measuremen
   do not speed up; strided 3x3 convs downsample; ~97 % of the MACs sit in 3x3 convs with
   >= 32 input channels, where int8 pays off;
 - default: 44 M MACs per 128x96 frame (<= 60 M budget).
+
+`model.stem = "pair"` (issue 22: the image-only model cannot see speed in one frame) feeds
+the stem the frame and the one before it stacked on channels, (H, W, 6): the feature of
+frame t is enc(f_t, f_t-1), so a window of n features reads n + 1 frames, and a frame with
+no predecessor (a recording's first row, a stream's first push) is paired with itself.
+Still one plain conv, and one encoder call per new frame when streaming (docs/model.md).
 """
 
 from __future__ import annotations
@@ -29,18 +35,26 @@ def conv_bn_relu(cin: int, cout: int, k: int, stride: int, padding: int) -> nn.S
                          nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
 
+def stem_frames(stem: str) -> int:
+    """Frames stacked on the stem's channels: 1 for "single", 2 for "pair" (f_t, f_t-1)."""
+    return 2 if stem == "pair" else 1
+
+
 class FrameEncoder(nn.Module):
-    """One uint8 RGB frame (B, H, W, 3) -> a feature vector (B, enc_fc2)."""
+    """One uint8 RGB frame (B, H, W, 3) [and the one before it, for the pair stem] -> a
+    feature vector (B, enc_fc2)."""
 
     def __init__(self, m: ModelConfig, width: int, height: int):
         super().__init__()
-        mean = torch.tensor(RGB_MEAN).view(1, 3, 1, 1)
-        std = torch.tensor(RGB_STD).view(1, 3, 1, 1)
+        self.pair = stem_frames(m.stem) == 2
+        channels = 3 * stem_frames(m.stem)
+        mean = torch.tensor(RGB_MEAN * stem_frames(m.stem)).view(1, channels, 1, 1)
+        std = torch.tensor(RGB_STD * stem_frames(m.stem)).view(1, channels, 1, 1)
         # x_normalised = x_uint8 * scale + shift, per channel
         self.register_buffer("in_scale", 1.0 / (255.0 * std))
         self.register_buffer("in_shift", -mean / std)
         self.normalisation_folded = False
-        self.stem = nn.Conv2d(3, m.stem_channels, 4, 4, 0, bias=True)
+        self.stem = nn.Conv2d(channels, m.stem_channels, 4, 4, 0, bias=True)
         self.stem_act = nn.Sequential(nn.BatchNorm2d(m.stem_channels), nn.ReLU(inplace=True))
         layers, cin = [], m.stem_channels
         for cout, s in zip(m.conv_channels, m.conv_strides, strict=True):
@@ -63,7 +77,9 @@ class FrameEncoder(nn.Module):
         )
         self.out_features = m.enc_fc2
 
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+    def forward(self, frames: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
+        if previous is not None:  # the pair stem's (B, H, W, 6): [RGB of f_t, RGB of f_t-1]
+            frames = torch.cat([frames, previous], dim=-1)
         x = frames.permute(0, 3, 1, 2).float()
         if not self.normalisation_folded:
             x = x * self.in_scale + self.in_shift
@@ -76,9 +92,9 @@ class FrameEncoder(nn.Module):
         straight into its first conv (no float Sub/Div on the input)."""
         if self.normalisation_folded:
             return
-        w = self.stem.weight  # (cout, 3, 4, 4)
-        self.stem.bias += (w * self.in_shift.view(1, 3, 1, 1)).sum(dim=(1, 2, 3))
-        w *= self.in_scale.view(1, 3, 1, 1)
+        w = self.stem.weight  # (cout, 3 or 6, 4, 4)
+        self.stem.bias += (w * self.in_shift).sum(dim=(1, 2, 3))
+        w *= self.in_scale
         self.normalisation_folded = True
 
 
@@ -178,15 +194,22 @@ class TrajectoryNet(nn.Module):
         super().__init__()
         d, m = cfg.data, cfg.model
         self.n_past, self.horizon = d.n_past, d.horizon
+        # frames in a window: n_past, and one more before them for the pair stem
+        self.window_frames = d.n_past + stem_frames(m.stem) - 1
         self.encoder = FrameEncoder(m, d.image_width, d.image_height)
         self.temporal = TemporalHead(m, self.encoder.out_features, d.horizon, d.dt)
         self.register_buffer("target_mean", torch.zeros(2 * d.horizon))
         self.register_buffer("target_std", torch.ones(2 * d.horizon))
 
     def forward_normalised(self, frames: torch.Tensor, odometry: torch.Tensor | None = None):
-        b, n = frames.shape[:2]
-        feats = self.encoder(frames.reshape(b * n, *frames.shape[2:])).reshape(b, n, -1)
-        return self.temporal(feats, odometry)
+        """frames (B, window_frames, H, W, 3), oldest first."""
+        b, n, shape = frames.shape[0], self.n_past, frames.shape[2:]
+        if self.encoder.pair:
+            feats = self.encoder(frames[:, 1:].reshape(b * n, *shape),
+                                 frames[:, :-1].reshape(b * n, *shape))
+        else:
+            feats = self.encoder(frames.reshape(b * n, *shape))
+        return self.temporal(feats.reshape(b, n, -1), odometry)
 
     def forward(self, frames: torch.Tensor, odometry: torch.Tensor | None = None):
         return self.forward_normalised(frames, odometry) * self.target_std + self.target_mean
@@ -196,7 +219,8 @@ class TrajectoryNet(nn.Module):
         """Normalised outputs for windows that share frames: the encoder runs once per unique
         frame (U, H, W, 3) and `index` (B, n) picks each window's features. Overlapping
         windows share n-1 of their n frames, so this is what makes training affordable on a
-        CPU; the result equals forward_normalised on the gathered frames (in eval mode)."""
+        CPU; the result equals forward_normalised on the gathered frames (in eval mode).
+        For the pair stem each unique frame carries its predecessor: (U, H, W, 6)."""
         return self.temporal(self.encoder(unique_frames)[index], odometry)
 
     @torch.no_grad()
