@@ -56,6 +56,16 @@ def fde(pred, true) -> float:
 aed = ade
 
 
+def speed_rmse(pred, true, dt: float) -> float:
+    """RMS error (m/s) of the speed a trajectory implies over its first step: |p_1| / dt
+    (the speed profile's "implied speed", eval/report.py), against the truth's |t_1| / dt.
+    Says whether a model sees how fast the ego goes (issue 22)."""
+    pred, true = _check(pred, true)
+    v_pred = np.linalg.norm(pred[:, 0], axis=-1) / dt
+    v_true = np.linalg.norm(true[:, 0], axis=-1) / dt
+    return float(np.sqrt(np.mean((v_pred - v_true) ** 2))) if len(pred) else float("nan")
+
+
 def summary(pred, true) -> dict:
     """The metric set every report uses; keys are stable (JSON consumers rely on them)."""
     n = int(np.asarray(true).shape[0])

@@ -1,0 +1,62 @@
+"""Issue 22's measurement, per trained run: test ADE and the speed error (RMS of the speed
+implied by the first predicted step, eval.metrics.speed_rmse) of the model and of the
+constant-velocity and constant-turn-rate baselines on the same test windows; with --int8,
+the run is exported (FP32 + INT8 window, edgetraj.export) and the INT8 ADE is added.
+One JSON line per run on stdout; the table in docs/results.md ("A motion-aware stem").
+
+    python scripts/stem_eval.py RUN [RUN ...] [--int8 EXPORT_ROOT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from edgetraj.data.dataset import load_dataset, run_recordings
+from edgetraj.eval import metrics
+from edgetraj.eval.baselines import all_baselines
+from edgetraj.train.loop import load_run, predict
+
+
+def measure(run: Path, int8_root: Path | None = None) -> dict:
+    model, cfg, meta = load_run(run)
+    data, _ = run_recordings(run, meta)
+    ds = load_dataset(data, cfg.data)
+    w = ds.split("test")
+    dt = float(w.offsets[0])
+    pred = predict(model, ds, w)
+    base = all_baselines(w)
+    out = {"run": str(run), "stem": cfg.model.stem, "seed": cfg.train.seed,
+           "data": [str(p) for p in data], "test_windows": len(w),
+           "best_epoch": meta.get("best_epoch"),
+           "ade_m": metrics.ade(pred, w.target), "speed_rmse_ms": metrics.speed_rmse(pred, w.target, dt)}
+    for name, key in (("constant_velocity", "cv"), ("constant_turn_rate", "ctrv")):
+        out[f"{key}_ade_m"] = metrics.ade(base[name], w.target)
+        out[f"{key}_speed_rmse_ms"] = metrics.speed_rmse(base[name], w.target, dt)
+    if int8_root is not None:
+        from edgetraj.export.pipeline import export_run
+
+        r = export_run(run, int8_root / run.name, int8=True, streaming=True, threads=1)
+        acc = r["accuracy"]
+        out |= {"fp32_onnx_ade_m": acc["fp32"]["ade_m"], "int8_ade_m": acc["int8"]["ade_m"],
+                "int8_step_ade_m": acc["int8_step"]["ade_m"],
+                "int8_ade_increase_rel": acc["ade_increase_rel"],
+                "parity": r["parity"]}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("--int8", type=Path, default=None, help="export each run under this folder")
+    args = ap.parse_args()
+    for run in args.runs:
+        print(json.dumps(measure(run, args.int8)), flush=True)
+
+
+if __name__ == "__main__":
+    np.set_printoptions(precision=4)
+    main()
