@@ -5,6 +5,7 @@ default single stem must stay what it was."""
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -168,3 +169,24 @@ def test_speed_rmse_is_the_first_steps_implied_speed():
     pred[0, 0] = [0.0, 3.0]     # 3 m sideways: 6 m/s, 2 m/s too slow
     pred[1, 1:] = 50.0          # later steps do not count
     assert speed_rmse(pred, true, 0.5) == pytest.approx(np.sqrt((2.0 ** 2 + 0) / 2))
+
+
+NPU_EXTRA = all(importlib.util.find_spec(m) for m in ("litert_torch", "ai_edge_litert", "ethosu"))
+
+
+@pytest.mark.skipif(not NPU_EXTRA, reason="needs the npu extra (make test-npu)")
+def test_pair_stem_fits_the_ethos_u_rules(pair_run, tmp_path):
+    """The Ethos-U export of a pair-stem run: every op on the NPU (the frames' CONCATENATION
+    included), both frame inputs int8 pixel - 128, the accuracy gate passed."""
+    from edgetraj.export.pipeline import export_run
+
+    r = export_run(pair_run, tmp_path / "npu", calib_samples=16, target="ethos-u55-256")
+    assert r["status"] == "ok" and r["accuracy"]["passed"]
+    for stem in ("model", "encoder", "step"):
+        v = r["vela"][f"{stem}.int8.tflite"]
+        assert v["cpu_ops"] == 0 and v["cpu_fallbacks"] == [] and v["npu_ops"] > 0
+    for stem in ("encoder", "step"):
+        io = r["files"][f"{stem}.int8.tflite"]["io"]
+        for name in ("frame", "previous_frame"):
+            assert io[name]["dtype"] == "int8" and io[name]["shape"][1:] == [48, 64, 3]
+            assert io[name]["scale"] == 1.0 and io[name]["zero_point"] == -128

@@ -12,7 +12,11 @@ export's accuracy comparison against the FP32 ONNX models:
 - the LSTM is written as cells: gates = FC_x(x) + FC_h(h) (two FCs and an ADD, no concat of
   differently scaled tensors), slices, LOGISTIC / TANH, MUL, ADD; in the step FC_x runs
   once on the new frame's feature and the ADD broadcasts it over the n runs;
-- every op sees batch 1: the window runs the encoder once per frame.
+- every op sees batch 1: the window runs the encoder once per frame;
+- the pair stem (model.stem = "pair") concatenates the frame and the previous one on the
+  channels (a CONCATENATION of two int8 inputs of one scale, on the NPU) before the same
+  space-to-depth, so its 1x1 conv has 6k^2 input channels; the step takes the previous frame
+  as an input.
 """
 
 from __future__ import annotations
@@ -29,9 +33,9 @@ from edgetraj.export.torch_wrappers import _gate_order
 
 
 class NpuModules(NamedTuple):
-    encoder: nn.Module   # frame (1, H, W, 3) float pixels -> feature (1, F)
-    step: nn.Module      # frame, state_h, state_c -> trajectory, state_h, state_c
-    window: nn.Module    # frames (n, H, W, 3) -> trajectory (1, 2H)
+    encoder: nn.Module   # frame (1, H, W, 3) float pixels [, previous_frame] -> feature (1, F)
+    step: nn.Module      # frame [, previous_frame], state_h, state_c -> trajectory, states
+    window: nn.Module    # frames (n [+ 1], H, W, 3) -> trajectory (1, 2H)
 
 
 def check_npu_config(cfg) -> None:
@@ -57,7 +61,8 @@ def npu_modules(net, cfg) -> NpuModules:
     net.fold_denormalisation_()
     enc = NpuEncoder(net.encoder, cfg.data.image_height, cfg.data.image_width).eval()
     n = cfg.data.n_past
-    return NpuModules(enc, NpuStep(net.temporal, enc, n).eval(),
+    step = (NpuPairStep if enc.pair else NpuStep)(net.temporal, enc, n)
+    return NpuModules(NpuPairEncoder(enc).eval() if enc.pair else enc, step.eval(),
                       NpuWindow(net.temporal, enc, n).eval())
 
 
@@ -83,9 +88,10 @@ class NpuEncoder(nn.Module):
             raise RuntimeError("fold the input normalisation into the stem first")
         self.k = enc.stem.kernel_size[0]
         self.h, self.w = height, width
+        self.pair, self.channels = enc.pair, enc.stem.in_channels  # 3, or 6 for the pair stem
         with torch.no_grad():
             w, b = _fold_bn(enc.stem.weight, enc.stem.bias, enc.stem_act[0])
-            # (cout, c, dy, dx) -> (cout, dy*3k + dx*3 + c): the space-to-depth order
+            # (cout, c, dy, dx) -> (cout, dy*Ck + dx*C + c): the space-to-depth order
             self.stem = _conv(w.permute(0, 2, 3, 1).reshape(w.shape[0], -1, 1, 1), b, 1, 0)
             self.convs = nn.ModuleList(
                 _conv(*_fold_bn(blk[0].weight, blk[0].bias, blk[1]), blk[0].stride,
@@ -104,10 +110,12 @@ class NpuEncoder(nn.Module):
                 self.fc0.weight.data.copy_(fc0.weight)
         self.fc1 = enc.fc[3]
 
-    def forward(self, frame):
-        h, w, k = self.h, self.w, self.k
-        x = frame.reshape(h // k, k, w // k, 3 * k).permute(0, 2, 1, 3)   # 4-D transpose
-        x = x.reshape(1, h // k, w // k, 3 * k * k).permute(0, 3, 1, 2)   # NCHW for torch
+    def forward(self, frame, previous_frame=None):
+        h, w, k, c = self.h, self.w, self.k, self.channels
+        if self.pair:
+            frame = torch.cat([frame, previous_frame], dim=-1)
+        x = frame.reshape(h // k, k, w // k, c * k).permute(0, 2, 1, 3)   # 4-D transpose
+        x = x.reshape(1, h // k, w // k, c * k * k).permute(0, 3, 1, 2)   # NCHW for torch
         x = torch.relu(self.stem(x))
         for conv in self.convs:
             x = torch.relu(conv(x))
@@ -116,6 +124,17 @@ class NpuEncoder(nn.Module):
         else:
             x = x.mean(dim=(2, 3))
         return torch.relu(self.fc1(torch.relu(self.fc0(x))))
+
+
+class NpuPairEncoder(nn.Module):
+    """The pair stem's encoder as exported: both frames are required inputs."""
+
+    def __init__(self, enc: NpuEncoder):
+        super().__init__()
+        self.enc = enc
+
+    def forward(self, frame, previous_frame):
+        return self.enc(frame, previous_frame)
 
 
 class NpuCell(nn.Module):
@@ -190,7 +209,10 @@ class NpuStep(nn.Module):
         self.register_buffer("zero", torch.zeros(1, self.hid))
 
     def forward(self, frame, state_h, state_c):
-        x = self.encoder(frame)                    # (1, F)
+        return self.advance(self.encoder(frame), state_h, state_c)
+
+    def advance(self, x, state_h, state_c):
+        """The new frame's feature x (1, F) through the n runs and the head."""
         hs, cs = [], []
         for k, cell in enumerate(self.cells):
             h0 = torch.cat([self.zero, state_h[k]], 0)   # (n, hid)
@@ -201,8 +223,16 @@ class NpuStep(nn.Module):
         return self.head(x[self.n - 1:]), torch.stack(hs), torch.stack(cs)
 
 
+class NpuPairStep(NpuStep):
+    """The pair stem's step: the previous frame is an input (the caller keeps it)."""
+
+    def forward(self, frame, previous_frame, state_h, state_c):
+        return self.advance(self.encoder(frame, previous_frame), state_h, state_c)
+
+
 class NpuWindow(nn.Module):
-    """frames (n, H, W, 3) -> trajectory (1, 2H): n encoder runs, the unrolled cells, head."""
+    """frames (n, H, W, 3) -> trajectory (1, 2H): n encoder runs, the unrolled cells, head.
+    The pair stem's window has n + 1 frames: run t reads frame t + 1 and frame t."""
 
     def __init__(self, temporal, encoder: NpuEncoder, n: int):
         super().__init__()
@@ -214,7 +244,10 @@ class NpuWindow(nn.Module):
         self.register_buffer("zero", torch.zeros(1, lstm.hidden_size))
 
     def forward(self, frames):
-        xs = [self.encoder(frames[t:t + 1]) for t in range(self.n)]
+        if self.encoder.pair:
+            xs = [self.encoder(frames[t + 1:t + 2], frames[t:t + 1]) for t in range(self.n)]
+        else:
+            xs = [self.encoder(frames[t:t + 1]) for t in range(self.n)]
         for cell in self.cells:
             h, c, out = self.zero, self.zero, []
             for x in xs:

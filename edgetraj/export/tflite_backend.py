@@ -26,7 +26,14 @@ from pathlib import Path
 import numpy as np
 
 from edgetraj.errors import EdgetrajError
-from edgetraj.runtime.model_spec import FRAME, FRAMES, STATE_C, STATE_H, output_names
+from edgetraj.runtime.model_spec import (
+    FRAME,
+    FRAMES,
+    PREVIOUS_FRAME,
+    STATE_C,
+    STATE_H,
+    output_names,
+)
 
 NPU_PACKAGES = {"litert_torch": "litert-torch", "ai_edge_litert": "ai-edge-litert",
                 "ethosu": "ethos-u-vela"}
@@ -93,18 +100,23 @@ def _torch_samples(kind: str, feeds) -> list[tuple]:
     def t(a):
         return torch.from_numpy(np.asarray(a, np.float32))
 
-    if kind == "encoder":
-        return [(t(f[None]),) for f in feeds[FRAME]]
+    if kind == "encoder":  # the pair stem's encoder takes the previous frame too
+        return [tuple(t(f[None]) for f in fs)
+                for fs in zip(*(feeds[k] for k in (FRAME, PREVIOUS_FRAME) if k in feeds),
+                              strict=True)]
     if kind == "window":
         return [(t(w),) for w in feeds[FRAMES]]
-    return [(t(f[FRAME]), t(f[STATE_H]), t(f[STATE_C])) for f in feeds]
+    return [tuple(t(f[k]) for k in (FRAME, PREVIOUS_FRAME, STATE_H, STATE_C) if k in f)
+            for f in feeds]
 
 
 def _quantizer(kind: str, cell_scale: float):
     from edgetraj.export.npu_quantizer import HIDDEN_SPEC, PIXEL_SPEC, NpuQuantizer, fixed_spec
 
-    inputs = {"encoder": {FRAME: PIXEL_SPEC}, "window": {FRAMES: PIXEL_SPEC},
-              "step": {FRAME: PIXEL_SPEC, STATE_H: HIDDEN_SPEC,
+    # PREVIOUS_FRAME: the pair stem's (a module without that input has no such placeholder)
+    inputs = {"encoder": {FRAME: PIXEL_SPEC, PREVIOUS_FRAME: PIXEL_SPEC},
+              "window": {FRAMES: PIXEL_SPEC},
+              "step": {FRAME: PIXEL_SPEC, PREVIOUS_FRAME: PIXEL_SPEC, STATE_H: HIDDEN_SPEC,
                        STATE_C: fixed_spec(cell_scale, 0)}}[kind]
     return NpuQuantizer(inputs, cell_scale, int16_outputs=() if kind == "encoder" else (0,))
 
