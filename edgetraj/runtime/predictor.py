@@ -22,6 +22,11 @@ Mistakes fail loudly: a frame of the wrong size or channel count, a timestamp no
 previous one, a model without edgetraj metadata, an encoder and a head that do not belong
 together, missing odometry for a model that uses it.
 
+A pair-stem model (model.stem = "pair") reads each frame with the one before it: the
+predictor keeps the previous preprocessed frame (a stream's first frame is its own
+predecessor, as a recording's first row is in training), and its window model and
+`predict_window` take n_past + 1 frames.
+
 No torch here, ever: this is what the torch-free runtime image runs.
 """
 
@@ -42,6 +47,7 @@ from edgetraj.runtime.model_spec import (
     FRAMES,
     ODOMETRY,
     PREFIX,
+    PREVIOUS_FRAME,
     STATE_C,
     STATE_H,
     ModelSpec,
@@ -123,6 +129,8 @@ class Predictor:
         # the encoder's spec for a pair: it sees the frames (size, camera); the rest is shared
         self.spec = self.specs[0]
         self.n_past = self.spec.n_past
+        self.pair = self.spec.stem_frames == 2
+        self.window_frames = self.spec.window_frames  # frames predict_window takes
         self.horizon = self.spec.horizon
         self.dt = self.spec.dt
         self.offsets_s = np.asarray(self.spec.offsets_s, dtype=np.float64)
@@ -195,12 +203,25 @@ class Predictor:
             np.stack(odometry_rows, out=m.inputs[ODOMETRY][0])
         return m.run({})[0].reshape(self.horizon, 2).copy()
 
-    def _encode(self, image: np.ndarray | None = None) -> np.ndarray:
-        """The encoder's (F,) feature of `image` (None: of the frame already in its input)."""
+    def _encode(self, image: np.ndarray | None = None,
+                previous: np.ndarray | None = None) -> np.ndarray:
+        """The encoder's (F,) feature of `image` (None: of the frame already in its input);
+        `previous` goes to the pair stem's previous-frame input (None: what it holds)."""
         m = self.models[0]
         if image is not None:
             np.copyto(m.inputs[FRAME][0], image)
+        if previous is not None:
+            np.copyto(m.inputs[PREVIOUS_FRAME][0], previous)
         return m.run({})[0][0].copy()
+
+    def _saved_inputs(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(buffer, copy) of the stream's inputs that predict_window overwrites: the step
+        model's state and the pair stem's previous frame."""
+        if self.kind == "window":
+            return []
+        names = ([STATE_H, STATE_C] if self.kind == "step" else []) + \
+            ([PREVIOUS_FRAME] if self.pair else [])
+        return [(self.models[0].inputs[n], self.models[0].inputs[n].copy()) for n in names]
 
     # -- input checks ------------------------------------------------------------------------
 
@@ -247,40 +268,49 @@ class Predictor:
     # -- prediction --------------------------------------------------------------------------
 
     def predict_window(self, frames_bgr, odometry=None, timestamps=None) -> np.ndarray:
-        """n_past raw frames, oldest first -> (H, 2) future positions in metres, in the ego
-        frame of the last frame, at `offsets_s` after it. Stateless (the stream is untouched)."""
+        """n_past raw frames (window_frames = n_past + 1 for the pair stem: the first one's
+        predecessor first), oldest first -> (H, 2) future positions in metres, in the ego
+        frame of the last frame, at `offsets_s` after it. Stateless (the stream is untouched).
+        Odometry: n_past rows, the last n_past frames'."""
         frames_bgr = list(frames_bgr)
-        if len(frames_bgr) != self.n_past:
-            raise EdgetrajError(f"frames: this model takes {self.n_past} past frames, got "
+        nf = self.window_frames
+        if len(frames_bgr) != nf:
+            raise EdgetrajError(f"frames: this model takes {nf} past frames, got "
                                 f"{len(frames_bgr)}")
         if timestamps is not None:
-            if len(timestamps) != self.n_past:
-                raise EdgetrajError(f"timestamps: expected {self.n_past}, got {len(timestamps)}")
+            if len(timestamps) != nf:
+                raise EdgetrajError(f"timestamps: expected {nf}, got {len(timestamps)}")
             self._check_times(timestamps, "frame")
         images = np.stack([self.preprocess(f, f"frame {i}") for i, f in enumerate(frames_bgr)])
         odo = self._odometry(odometry, self.n_past, "odometry")
         if self.kind == "window":
             return self._trajectory(self.models[0], FRAMES, images, odo)
-        if self.kind == "step":  # n steps from a zero state: the stream's state is put back
-            m = self.models[0]
-            stream = [m.inputs[STATE_H].copy(), m.inputs[STATE_C].copy()]
-            try:
-                m.inputs[STATE_H][...] = 0
-                m.inputs[STATE_C][...] = 0
-                for k in range(self.n_past):
-                    np.copyto(m.inputs[FRAME][0], images[k])
-                    y = self._run_step(None if odo is None else odo[k:k + 1],
-                                       None if odo is None or k == 0 else odo[k - 1:k])
-                return y.reshape(self.horizon, 2).copy()
-            finally:
-                np.copyto(m.inputs[STATE_H], stream[0])
-                np.copyto(m.inputs[STATE_C], stream[1])
-        feats = [self._encode(im) for im in images]
-        return self._trajectory(self.models[1], FEATURES, feats, odo)
+        p = int(self.pair)  # images[k + p] is the frame of step k, images[k] its predecessor
+        saved = self._saved_inputs()  # put back after: the stream is untouched
+        try:
+            if self.kind == "streaming":
+                feats = [self._encode(images[k + p], images[k] if p else None)
+                         for k in range(self.n_past)]
+                return self._trajectory(self.models[1], FEATURES, feats, odo)
+            m = self.models[0]  # the step model: n steps from a zero state
+            m.inputs[STATE_H][...] = 0
+            m.inputs[STATE_C][...] = 0
+            for k in range(self.n_past):
+                np.copyto(m.inputs[FRAME][0], images[k + p])
+                if p:
+                    np.copyto(m.inputs[PREVIOUS_FRAME][0], images[k])
+                y = self._run_step(None if odo is None else odo[k:k + 1],
+                                   None if odo is None or k == 0 else odo[k - 1:k])
+            return y.reshape(self.horizon, 2).copy()
+        finally:
+            for buf, copy in saved:
+                np.copyto(buf, copy)
 
     def reset(self) -> None:
         """Forget the stream (a new drive, or a gap the model must not bridge)."""
-        self._cache: deque = deque(maxlen=self.n_past)  # model inputs or encoder features
+        # model inputs (window_frames of them) or encoder features (n_past)
+        self._cache: deque = deque(maxlen=self.window_frames if self.kind == "window"
+                                   else self.n_past)
         self._odo: deque = deque(maxlen=self.n_past)
         self._prev_odo: np.ndarray | None = None  # the step model's previous odometry
         self._last_t: float | None = None
@@ -318,20 +348,36 @@ class Predictor:
         self._timed = timestamp is not None
         if timestamp is not None:
             self._last_t = float(timestamp)
+        first = self._pushed == 0
         self._pushed += 1
+        if self.pair and self.kind != "window" and first:
+            # a stream's first frame is its own predecessor (as a recording's first row)
+            np.copyto(self.models[0].inputs[PREVIOUS_FRAME], self.models[0].inputs[FRAME])
         if self.kind == "step":
             y = self._run_step(odo, self._prev_odo)
             self._prev_odo = odo
+            self._keep_as_previous()
             if self._pushed < self.n_past:
                 return None
             return y.reshape(self.horizon, 2).copy()
-        self._cache.append(image if self.kind == "window" else self._encode())
+        if self.kind == "window":
+            if self.pair and not self._cache:
+                self._cache.append(image)
+            self._cache.append(image)
+        else:
+            self._cache.append(self._encode())
+            self._keep_as_previous()
         if odo is not None:
             self._odo.append(odo[0])
-        if len(self._cache) < self.n_past:
+        if len(self._cache) < self._cache.maxlen:
             return None
         name = FRAMES if self.kind == "window" else FEATURES
         return self._trajectory(self.models[-1], name, self._cache, self._odo)
+
+    def _keep_as_previous(self) -> None:
+        """The pair stem: the frame just run is the next push's previous frame."""
+        if self.pair:
+            np.copyto(self.models[0].inputs[PREVIOUS_FRAME], self.models[0].inputs[FRAME])
 
 
 def _zero_feed(spec: ModelSpec, sess) -> dict[str, np.ndarray]:
