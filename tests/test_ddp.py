@@ -39,7 +39,9 @@ REL_TOL = 1e-4
 
 def _metrics(run) -> list[dict]:
     with open(run / "metrics.csv") as f:
-        return [{k: float(v) for k, v in r.items() if k != "seconds"} for r in csv.DictReader(f)]
+        # wall-clock columns differ between any two runs
+        return [{k: float(v) for k, v in r.items() if k not in ("seconds", "elapsed_s")}
+                for r in csv.DictReader(f)]
 
 
 @pytest.fixture(scope="module")

@@ -221,6 +221,9 @@ def train_in_folder(folder: RunFolder, data_paths, cfg: Config, progress: bool, 
     # per-window loss weights (all 1 unless train.stop_weight says otherwise)
     weights = _stop_weights(tr, cfg.train.stop_weight).astype(np.float32)
     val_weights = _stop_weights(va, cfg.train.stop_weight)
+    if writes:  # the data is ready: what a user waits for before the first epoch
+        log(f"training on {len(tr)} train / {len(va)} val windows of {len(ds.sources)} "
+            f"recording(s)")
     bar, epochs = _epoch_range(state.start_epoch, cfg.train.epochs, progress)
     for epoch in epochs:
         t0 = time.perf_counter()
