@@ -241,7 +241,8 @@ def test_drives_on_ray_make_a_manifest_of_what_they_are(ray_dataset):
     raw = json.loads((out / MANIFEST_NAME).read_text())
     assert raw["settings"] == {"level": 2, "frames": 60, "frame_interval_s": 0.5,
                                "network": "ring", "osm": None, "image_size": [200, 150],
-                               "camera_ahead_m": 0.0, "sensor_noise": False}
+                               "camera_ahead_m": 0.0, "sensor_noise": False,
+                               "road_texture": True}
     assert raw["pending"] == []
     for seed, d in zip((0, 1), raw["drives"], strict=True):
         sim = json.loads((out / d["name"] / "simulation.json").read_text())
@@ -303,3 +304,21 @@ def test_a_user_error_in_a_drive_is_not_retried_and_is_one_line(tmp_path):
     assert not [p for p in (tmp_path / "DATA").iterdir() if p.name.startswith("drive-")]
     with pytest.raises(EdgetrajError, match="not finished"):
         load_manifest(tmp_path / "DATA")
+
+
+@needs_ray
+@needs_sim
+def test_the_cli_makes_a_dataset_with_the_road_it_was_asked_for(tmp_path):
+    """`simulate --seeds` passes every drive option on (--flat-road once failed there with a
+    TypeError: simulate_many did not know road_texture), and the manifest records it."""
+    for flat, name in ((True, "FLAT"), (False, "TEXTURED")):
+        r = CliRunner().invoke(cli, ["simulate", "--level", "1", "--seeds", "0", "--frames", "6",
+                                     "--out", str(tmp_path / name), "--quiet",
+                                     *(["--flat-road"] if flat else [])])
+        assert r.exit_code == 0, r.output
+        raw = json.loads((tmp_path / name / MANIFEST_NAME).read_text())
+        assert raw["settings"]["road_texture"] is (not flat)
+        sim = json.loads((tmp_path / name / raw["drives"][0]["name"] / "simulation.json")
+                         .read_text())
+        assert (sim["road_texture"] is None) is flat
+        assert raw["drives"][0]["road_texture"] is (not flat)

@@ -32,7 +32,16 @@ MANIFEST_NAME = "dataset.json"
 MANIFEST_FORMAT = "edgetraj-dataset/1"
 # The simulation settings all drives of one dataset share (keys of simulation.json).
 SETTING_KEYS = ("level", "frames", "frame_interval_s", "network", "osm", "image_size",
-                "camera_ahead_m", "sensor_noise")
+                "camera_ahead_m", "sensor_noise", "road_texture")
+
+
+def _setting(summary: dict, key: str):
+    """A drive's value of a dataset setting, from its simulation.json. road_texture is
+    recorded there as the texture's parameters (None: flat colours); the dataset says
+    whether its drives have one."""
+    if key == "road_texture":
+        return summary.get(key) is not None
+    return summary.get(key)
 
 
 def table_hash(path: str | os.PathLike) -> str:
@@ -77,7 +86,7 @@ def drive_entry(drive_dir: str | os.PathLike) -> dict:
         raise EdgetrajError(f"{summary_path}: not readable ({e})") from None
     table = find_table(drive_dir)
     return {"name": drive_dir.name, "seed": summary.get("seed"),
-            **{k: summary.get(k) for k in SETTING_KEYS},
+            **{k: _setting(summary, k) for k in SETTING_KEYS},
             "tags": summary.get("tags", {}), "table": table.name,
             "table_sha256": table_hash(table)}
 

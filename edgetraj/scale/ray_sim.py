@@ -43,7 +43,7 @@ from edgetraj.errors import EdgetrajError
 
 # simulate() options a dataset's drives share (the rest are per drive or per run).
 DRIVE_OPTIONS = ("frame_interval", "network", "osm", "image_size", "sensor_noise",
-                 "camera_ahead_m")
+                 "camera_ahead_m", "road_texture")
 MAX_SEEDS = 100_000
 
 
@@ -85,7 +85,8 @@ def dataset_settings(level: int, frames: int | None, options: dict) -> dict:
             "frame_interval_s": float(o["frame_interval"]), "network": o["network"],
             "osm": str(Path(o["osm"]).resolve()) if o["osm"] is not None else None,
             "image_size": [int(v) for v in o["image_size"]],
-            "camera_ahead_m": float(o["camera_ahead_m"]), "sensor_noise": bool(o["sensor_noise"])}
+            "camera_ahead_m": float(o["camera_ahead_m"]), "sensor_noise": bool(o["sensor_noise"]),
+            "road_texture": bool(o["road_texture"])}
 
 
 def simulate_options(settings: dict, render_threads: int) -> dict:
@@ -93,7 +94,8 @@ def simulate_options(settings: dict, render_threads: int) -> dict:
     return {"frame_interval": settings["frame_interval_s"], "network": settings["network"],
             "osm": settings["osm"], "image_size": tuple(settings["image_size"]),
             "sensor_noise": settings["sensor_noise"],
-            "camera_ahead_m": settings["camera_ahead_m"], "workers": render_threads}
+            "camera_ahead_m": settings["camera_ahead_m"],
+            "road_texture": settings["road_texture"], "workers": render_threads}
 
 
 # --- what runs in a Ray worker ----------------------------------------------------------
