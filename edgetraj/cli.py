@@ -583,19 +583,23 @@ def report(run, data, int8_model, out, as_json):
               help="Trials at a time.")
 @click.option("--epochs", type=click.IntRange(1), default=None,
               help="Fix train.epochs for every trial (a quick pass over a space).")
+@click.option("--workers-per-trial", type=click.IntRange(1), default=1, show_default=True,
+              help="Data-parallel workers of each trial's training (DDP on Ray Train, the "
+                   "ddp extra; docs/scale.md).")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Seeds the searcher and the trials' training.")
 @click.option("--resume", is_flag=True, help="Continue the sweep in --out.")
 @click.option("--quiet", is_flag=True, help="No line per finished trial.")
 @_json_option
-def sweep(data, space, trials, device, fps, out, address, max_concurrent, epochs, seed, resume,
-          quiet, as_json):
+def sweep(data, space, trials, device, fps, out, address, max_concurrent, epochs,
+          workers_per_trial, seed, resume, quiet, as_json):
     """Hyperparameter search on Ray Tune (ASHA + Optuna) for the most accurate model that fits
     a device (the 'sweep' extra); test numbers never steer it."""
     from edgetraj.scale.sweep import format_summary, run_sweep
 
     result = run_sweep(list(data), space, trials, device, fps=fps, out=out, address=address,
                        resume=resume, max_concurrent=max_concurrent, seed=seed, epochs=epochs,
+                       workers_per_trial=workers_per_trial,
                        log=(lambda m: None) if quiet else _note)
     _print_result(result, as_json, format_summary)
 
