@@ -41,7 +41,7 @@ $(NPU_STAMP): pyproject.toml constraints-npu.txt
 	touch $(NPU_STAMP)
 
 test-npu: $(NPU_STAMP)
-	$(NPU_VENV)/bin/python -m pytest -q tests/test_npu.py
+	$(NPU_VENV)/bin/python -m pytest -q tests/test_npu.py tests/test_stem.py::test_pair_stem_fits_the_ethos_u_rules
 
 # The peers (OpenVINO, NNCF): installs the bench extra, runs their tests (no timing goals).
 test-bench: $(STAMP)
