@@ -29,6 +29,7 @@ from pathlib import Path
 import _fixtures
 
 from edgetraj.bench.environment import cpu_info
+from edgetraj.data.frames import cache_dir
 
 EDGETRAJ = str(Path(sys.executable).with_name("edgetraj"))
 READY = "training on "
@@ -91,8 +92,8 @@ def main() -> None:
     data = args.dataset / args.data_drive if args.data_drive else drives[0]
     mine = [d for d in drives if d != data]
     runs = [one_run(data, mine, args.train_seconds) for _ in range(args.runs)]
-    store_mb = sum(f.stat().st_size for f in args.dataset.rglob("*") if f.is_file()
-                   and ".frame" in f.name) / 2**20
+    store = cache_dir() / "frame-store"  # every entry there, this dataset's and others'
+    store_mb = sum(f.stat().st_size for f in store.rglob("*") if f.is_file()) / 2**20
     result = {"dataset": str(args.dataset), "drives": len(drives),
               "manifest_drives": len(manifest.get("drives", [])), "data": data.name,
               "runs": runs, "cpu": cpu_info(), "cores": len(os.sched_getaffinity(0)), "loadavg": os.getloadavg()[0],
@@ -106,7 +107,8 @@ def main() -> None:
           f"{' '.join(k for k, v in result['cpu']['flags'].items() if v) or 'none'}; "
           f"load {result['loadavg']:.2f}\n\n"
           f"{len(drives)} drives in {args.dataset.name}: --data {data.name}, --mine the "
-          f"other {len(mine)}; frame store files {store_mb:.0f} MB; `{runs[-1]['line']}`\n\n"
+          f"other {len(mine)}; frame store ({store}) {store_mb:.0f} MB in all; "
+          f"`{runs[-1]['line']}`\n\n"
           "| run | launch -> first epoch s (goal <= 10) | RSS then MB | peak RSS training MB "
           "(goal < 4096) | trained s |\n| --- | --- | --- | --- | --- |\n" + rows + "\n")
     (args.out / "train_start.md").write_text(md)
