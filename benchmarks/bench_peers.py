@@ -68,11 +68,10 @@ def io_binding_runner(path):
     return make
 
 
-def comparison(e: Path, rec: Path, args) -> list[dict]:
+def comparison(paths: list[Path], rec: Path, args) -> list[dict]:
     """Every model on every runtime setting, interleaved, `args.repeats` times."""
     from edgetraj.bench.harness import format_table, run_bench
 
-    paths = [e / m for m in MODELS]
     out = []
     for k in range(args.repeats):
         print(f"bench_peers: comparison {k + 1}/{args.repeats}", file=sys.stderr, flush=True)
@@ -85,27 +84,42 @@ def comparison(e: Path, rec: Path, args) -> list[dict]:
     return out
 
 
-def io_binding_pass(e: Path, rec: Path, args) -> list[dict]:
+def io_binding_pass(paths: list[Path], rec: Path, args) -> list[dict]:
     """Each model alone with its IO-binding twin, interleaved, `args.repeats` times: the
     median per-round ratio IO binding / sess.run decides edgetraj.bench.harness's
     ORT_IO_BINDING default."""
     from edgetraj.bench.harness import run_bench
 
     out = []
-    for name in MODELS:
-        reps = []
+    for path in paths:
+        name, reps = path.name, []
         for k in range(args.repeats):
             print(f"bench_peers: {name} io binding vs run {k + 1}/{args.repeats}",
                   file=sys.stderr, flush=True)
-            r = run_bench([e / name], threads=args.threads, warmup=args.warmup,
+            r = run_bench([path], threads=args.threads, warmup=args.warmup,
                           runs=args.io_runs, data=rec, io_binding=False,
-                          extra=[io_binding_runner(e / name)])
+                          extra=[io_binding_runner(path)])
             plain, bound = r["models"]
             reps.append({"run_p50_ms": plain["p50_ms"], "io_binding_p50_ms": bound["p50_ms"],
                          "round_ratio": bound["ratio_per_round_median"],
                          "load_1m": r["environment"]["load_average_1m"]})
         out.append({"model": name, "repeats": reps,
                     "median_round_ratio": float(np.median([x["round_ratio"] for x in reps]))})
+    return out
+
+
+def openvino_recipe_models(folder: Path | None, work: Path) -> list[Path]:
+    """The INT8 window and step models of an `export --runtime openvino` folder, copied to
+    distinct names (the tables name models by file name)."""
+    import shutil
+
+    if folder is None:
+        return []
+    out = []
+    for name in ("model.int8.onnx", "step.int8.onnx"):
+        dst = work / name.replace(".int8.", ".int8-openvino.")
+        shutil.copyfile(folder / name, dst)
+        out.append(dst)
     return out
 
 
@@ -158,32 +172,43 @@ def _bench_alone(model: Path, args) -> dict:
             "environment": r["environment"]}
 
 
-def cross_check(e: Path, args) -> list[dict]:
+def cross_check(paths: list[Path], args) -> list[dict]:
     """bench's OpenVINO runner alone vs benchmark_app per model, alternating which tool
-    runs first (the first repeat is bench's: it resolves the shapes benchmark_app gets)."""
+    runs first (the first repeat is bench's: it resolves the shapes benchmark_app gets).
+    Like is compared with like: benchmark_app reports each call's request.latency
+    (openvino/tools/benchmark/benchmark.py, `times.append(request.latency)`), the time
+    inside OpenVINO, so bench's figure checked is the same property of its own calls
+    (`runtime_own_p50_ms`); its wall-clock p50, which adds the Python call, is beside it."""
     from edgetraj.bench.pinning import pin_cores
 
     cores = pin_cores(args.threads)
     out = []
-    for name in MODELS:
-        reps, shapes = [], None
+    for path in paths:
+        name, reps, shapes = path.name, [], None
         for k in range(args.app_repeats):
             print(f"bench_peers: {name} vs benchmark_app {k + 1}/{args.app_repeats}",
                   file=sys.stderr, flush=True)
             if k % 2 == 1:
-                app, cmd = benchmark_app_ms(e / name, shapes, args.threads, args.runs, cores)
-                m = _bench_alone(e / name, args)
+                app, cmd = benchmark_app_ms(path, shapes, args.threads, args.runs, cores)
+                m = _bench_alone(path, args)
             else:
-                m = _bench_alone(e / name, args)
+                m = _bench_alone(path, args)
                 shapes = m["input_shapes"]
-                app, cmd = benchmark_app_ms(e / name, shapes, args.threads, args.runs, cores)
-            reps.append({"bench_p50_ms": m["p50_ms"], "app_median_ms": app["median"],
-                         "ratio": m["p50_ms"] / app["median"], "bench_min_ms": m["min_ms"],
+                app, cmd = benchmark_app_ms(path, shapes, args.threads, args.runs, cores)
+            reps.append({"bench_own_p50_ms": m["runtime_own_p50_ms"],
+                         "bench_p50_ms": m["p50_ms"], "app_median_ms": app["median"],
+                         "ratio": m["runtime_own_p50_ms"] / app["median"],
+                         "wall_ratio": m["p50_ms"] / app["median"],
+                         "call_overhead_ms": m["call_overhead_p50_ms"],
+                         "bench_min_ms": m["min_ms"],
                          "app_min_ms": app["min"], "min_ratio": m["min_ms"] / app["min"],
                          "load_1m": m["load_1m"], "command": cmd,
                          "first": "benchmark_app" if k % 2 == 1 else "bench"})
         ratio = float(np.median([x["ratio"] for x in reps]))
         out.append({"model": name, "repeats": reps, "median_ratio": ratio,
+                    "median_wall_ratio": float(np.median([x["wall_ratio"] for x in reps])),
+                    "median_call_overhead_ms": float(np.median([x["call_overhead_ms"]
+                                                                for x in reps])),
                     "environment": m["environment"],
                     "median_min_ratio": float(np.median([x["min_ratio"] for x in reps])),
                     "agrees_within_10_percent": abs(ratio - 1) <= AGREEMENT})
@@ -198,7 +223,7 @@ def comparison_lines(results: list[dict]) -> list[str]:
     lines = ["| model | ORT run p50 ms | ORT IO binding p50 ms | OpenVINO p50 ms | old "
              "OpenVINO runner p50 ms | OpenVINO / ORT | fastest |",
              "|---|---|---|---|---|---|---|"]
-    for name in MODELS:
+    for name in [Path(p).name for p in results[0]["fastest_runtime"]]:
         ort_name = f"step {name}" if name.startswith("step") else name
         ov_name = f"openvino {'step ' if name.startswith('step') else ''}{name}"
         cols = []
@@ -216,14 +241,19 @@ def comparison_lines(results: list[dict]) -> list[str]:
 
 
 def cross_check_lines(checks: list[dict]) -> list[str]:
-    lines = ["| model | bench OpenVINO p50 ms per repeat | benchmark_app median ms per repeat "
-             "| ratio per repeat | median ratio | within 10 % | min / min, median over repeats "
-             "|", "|---|---|---|---|---:|---|---:|"]
+    lines = ["Both columns of OpenVINO's time are request.latency, the time inside OpenVINO "
+             "(what benchmark_app reports); bench's wall-clock p50 adds the Python call "
+             "(copy in, start_async/wait), shown as its own ratio and overhead.", "",
+             "| model | bench request.latency p50 ms per repeat | benchmark_app median ms per "
+             "repeat | ratio per repeat | median ratio | within 10 % | bench wall p50 / app, "
+             "median | call overhead ms, median | min / min, median |",
+             "|---|---|---|---|---:|---|---:|---:|---:|"]
     for c in checks:
         reps, agree = c["repeats"], "yes" if c["agrees_within_10_percent"] else "**no**"
-        lines.append(f"| {c['model']} | {_per_repeat(reps, 'bench_p50_ms', '.3f')} | "
+        lines.append(f"| {c['model']} | {_per_repeat(reps, 'bench_own_p50_ms', '.3f')} | "
                      f"{_per_repeat(reps, 'app_median_ms', '.3f')} | "
                      f"{_per_repeat(reps, 'ratio', '.2f')} | {c['median_ratio']:.3f} | {agree} | "
+                     f"{c['median_wall_ratio']:.3f} | {c['median_call_overhead_ms']:.3f} | "
                      f"{c['median_min_ratio']:.3f} |")
     return lines
 
@@ -260,6 +290,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--io-runs", type=int, default=1000, help="rounds of each IO-binding pass")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--export", type=Path, help="an export folder (default: export afresh)")
+    ap.add_argument("--openvino-export", type=Path, metavar="DIR",
+                    help="an `export --runtime openvino` folder of the same run: its INT8 "
+                         "window and step models are timed too (as *.int8-openvino.onnx)")
     ap.add_argument("--out", type=Path, default=_fixtures.ROOT / "benchmarks" / "results")
     args = ap.parse_args(argv)
 
@@ -269,9 +302,10 @@ def main(argv: list[str] | None = None) -> int:
         work = Path(tmp)
         rec = _fixtures.synthetic_recording(work / "rec")
         e = _fixtures.export_or_fresh(work, rec, args.export, "bench_peers")
-        results = [] if args.check_only else comparison(e, rec, args)
-        io_passes = [] if args.check_only else io_binding_pass(e, rec, args)
-        checks = cross_check(e, args)
+        paths = [e / m for m in MODELS] + openvino_recipe_models(args.openvino_export, work)
+        results = [] if args.check_only else comparison(paths, rec, args)
+        io_passes = [] if args.check_only else io_binding_pass(paths, rec, args)
+        checks = cross_check(paths, args)
     text = report(results, io_passes, checks, argv or sys.argv[1:])
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)

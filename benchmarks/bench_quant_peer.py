@@ -10,10 +10,12 @@ model and the same calibration windows, latency and test-split ADE on both runti
 2. exports it with `export_run` (our recipe) while recording the calibration feeds the
    export hands to `quantize.quantize_model` for the window model: the very arrays, not a
    re-derivation (their SHA-256 is checked against export.json's `calib_data_sha256`);
+   and again with our OpenVINO recipe (`export --runtime openvino`), checked to calibrate
+   on the same windows;
 3. quantizes the same FP32 file with NNCF on those windows, twice: `nncf.quantize` on the
    ONNX model (a QDQ ONNX file both runtimes run) and on OpenVINO's model of it (an IR for
    OpenVINO);
-4. times FP32, ours and NNCF's on ORT and on OpenVINO, interleaved (`run_bench`, the order
+4. times FP32, ours (both recipes) and NNCF's on ORT and on OpenVINO, interleaved (`run_bench`, the order
    reversed every other repeat), and computes each one's test-split ADE on the runtime it
    was timed on;
 5. writes benchmarks/results/quant_peer.md and quant_peer.json.
@@ -41,6 +43,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import _fixtures  # noqa: E402
 
 WINDOW_FP32 = "model.fp32.onnx"
+# `export --runtime openvino`'s INT8 recipe (edgetraj.export.quantize.RUNTIME_RECIPES)
+OPENVINO_RECIPE = {"fc": "static", "lstm": "fp32"}
 
 
 @contextlib.contextmanager
@@ -62,12 +66,15 @@ def recorded_quantize_inputs():
         quantize.quantize_model = original
 
 
-def export_capturing_calibration(run: Path, out: Path, calib_samples: int = 16) -> dict:
-    """`export_run` with INT8 (our recipe), and the window model's calibration feeds."""
+def export_capturing_calibration(run: Path, out: Path, calib_samples: int = 16,
+                                 **recipe) -> dict:
+    """`export_run` with INT8 (our recipe; `recipe`: export_run's fc=/lstm=), and the window
+    model's calibration feeds."""
     from edgetraj.export.pipeline import export_run
 
     with recorded_quantize_inputs() as seen:
-        report = export_run(run, out, int8=True, streaming=True, calib_samples=calib_samples)
+        report = export_run(run, out, int8=True, streaming=True, calib_samples=calib_samples,
+                            **recipe)
     feeds = seen[WINDOW_FP32]
     h = hashlib.sha256(feeds["frames"].tobytes())  # as export.json's calib_data_sha256
     if "odometry" in feeds:
@@ -211,7 +218,9 @@ def markdown(report: dict) -> str:
         "within a repeat.", "",
         model_line + f" Calibration: the {report['calibration']['windows']} training-split "
         f"windows our export used (SHA-256 {report['calibration']['sha256'][:12]}, equal to "
-        f"export.json's: {report['calibration']['sha256_matches_export']}). ADE on "
+        f"export.json's: {report['calibration']['sha256_matches_export']}; the same windows "
+        "for the `--runtime openvino` export: "
+        f"{report['calibration'].get('openvino_recipe_sha256_matches')}). ADE on "
         f"{report['accuracy_windows']} test windows.", "",
         "| model | quantizer | runtime | p50 ms per repeat | p50 / FP32 on the same runtime "
         "| test ADE m | ADE vs FP32 | mean abs diff to FP32 m | last-step bias x, y m |",
@@ -235,13 +244,16 @@ def markdown(report: dict) -> str:
     return "\n".join(lines)
 
 
-def candidates_for(e: Path, nncf: dict) -> dict[str, dict]:
+def candidates_for(e: Path, e_ov: Path, nncf: dict) -> dict[str, dict]:
     out = {}
     for runtime in ("onnxruntime", "openvino"):
         out[f"fp32 {runtime}"] = {"file": str(e / WINDOW_FP32), "quantizer": "none (FP32)",
                                   "runtime": runtime}
         out[f"ours {runtime}"] = {"file": str(e / "model.int8.onnx"), "runtime": runtime,
                                   "quantizer": "ours (ORT static QDQ + dynamic FC/LSTM)"}
+        out[f"ours-openvino {runtime}"] = {
+            "file": str(e_ov / "model.int8.onnx"), "runtime": runtime,
+            "quantizer": "ours, --runtime openvino (static QDQ convs and FC, LSTM FP32)"}
         out[f"nncf-onnx {runtime}"] = {"file": nncf["nncf_onnx"], "runtime": runtime,
                                        "quantizer": "NNCF on the ONNX model"}
     out["nncf-ov openvino"] = {"file": nncf["nncf_ov_xml"], "runtime": "openvino",
@@ -280,9 +292,14 @@ def main(argv: list[str] | None = None) -> int:
         print("bench_quant_peer: exporting (our recipe) ...", file=sys.stderr, flush=True)
         exp = export_capturing_calibration(run, work / "export", args.calib_samples)
         e = work / "export"
+        print("bench_quant_peer: exporting (our OpenVINO recipe) ...", file=sys.stderr,
+              flush=True)
+        exp_ov = export_capturing_calibration(run, work / "export-openvino", args.calib_samples,
+                                              **OPENVINO_RECIPE)
+        e_ov = work / "export-openvino"
         print("bench_quant_peer: NNCF ...", file=sys.stderr, flush=True)
         nncf = nncf_models(e / WINDOW_FP32, exp["calibration"]["feeds"], work / "nncf")
-        cands = candidates_for(e, nncf)
+        cands = candidates_for(e, e_ov, nncf)
         ds, test_w = test_split(run, rec)
         acc = accuracy(cands, ds, test_w, args.threads)
         lat = latency(e / WINDOW_FP32, cands, rec, args)
@@ -293,7 +310,9 @@ def main(argv: list[str] | None = None) -> int:
             "run": str(args.run) if args.run else None,
             "calibration": {"windows": cal["windows"], "sha256": cal["sha256"],
                             "sha256_matches_export": cal["sha256"] ==
-                            exp["report"]["quantization"]["calib_data_sha256"]},
+                            exp["report"]["quantization"]["calib_data_sha256"],
+                            "openvino_recipe_sha256_matches": cal["sha256"] ==
+                            exp_ov["calibration"]["sha256"]},
             "export_quantization": exp["report"]["quantization"], "nncf": nncf,
             "candidates": cands, "accuracy": acc, "accuracy_windows": len(test_w),
             "latency": [{k: v for k, v in r.items() if k != "result"} for r in lat],

@@ -284,10 +284,16 @@ def budget_cmd(model, streaming, device, fps, batch, dims, per_layer, allow_unkn
 @click.option("--streaming-models/--no-streaming-models", "streaming_models", default=True,
               show_default=True,
               help="Also write encoder.*, temporal.* and step.* for frame-by-frame inference.")
-@click.option("--lstm", type=click.Choice(["dynamic", "fp32"]), default="dynamic",
-              show_default=True, help="INT8 models: DynamicQuantizeLSTM or keep the LSTM FP32.")
-@click.option("--fc", type=click.Choice(["dynamic", "static"]), default="dynamic",
-              show_default=True, help="INT8 models: fully connected layers dynamic or static.")
+@click.option("--runtime", type=click.Choice(["ort", "openvino"]), default="ort",
+              show_default=True,
+              help="INT8 models: the runtime they are made for (its --fc/--lstm defaults: ort "
+                   "dynamic/dynamic, openvino static/fp32; docs/export.md). Both run on either.")
+@click.option("--lstm", type=click.Choice(["dynamic", "fp32"]), default=None,
+              help="INT8 models: DynamicQuantizeLSTM or keep the LSTM FP32 [default: from "
+                   "--runtime].")
+@click.option("--fc", type=click.Choice(["dynamic", "static"]), default=None,
+              help="INT8 models: fully connected layers dynamic or static [default: from "
+                   "--runtime].")
 @click.option("--gemm-convs/--no-gemm-convs", default=False, show_default=True,
               help="INT8 models: AMX-INT8 conv path (faster under load or on 1 thread; "
                    "slower on a quiet machine at 2 threads, docs/export.md).")
@@ -297,7 +303,7 @@ def budget_cmd(model, streaming, device, fps, batch, dims, per_layer, allow_unkn
                    "extra, docs/npu.md).")
 @_json_option
 def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
-           max_ade_increase, streaming_models, lstm, fc, gemm_convs, target, as_json):
+           max_ade_increase, streaming_models, runtime, lstm, fc, gemm_convs, target, as_json):
     """ONNX export (FP32 and INT8) with parity checks and the INT8 accuracy gate.
 
     A failed gate is exit code 3; the files are kept and export.json says "failed"."""
@@ -305,8 +311,9 @@ def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
 
     r = export_run(run, out, int8=int8, calib_data=calib_data, calib_samples=calib_samples,
                    calibration=calibration, per_channel=per_channel,
-                   max_ade_increase=max_ade_increase, streaming=streaming_models, lstm=lstm,
-                   fc=fc, gemm_convs=gemm_convs, target=target, log=_note)
+                   max_ade_increase=max_ade_increase, streaming=streaming_models,
+                   runtime=runtime, lstm=lstm, fc=fc, gemm_convs=gemm_convs, target=target,
+                   log=_note)
     _print_result(r, as_json, format_export)
     if r["status"] != "ok":
         raise EdgetrajError(f"{out}/export.json: {r['failure']} (files kept, marked failed)",

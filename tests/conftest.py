@@ -86,3 +86,17 @@ def exported_dir(trained_run, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("export") / "export"
     export_run(trained_run, out, int8=True, streaming=True, calib_samples=16)
     return out
+
+
+@pytest.fixture(scope="session")
+def openvino_exported_dir(trained_run, tmp_path_factory) -> Path:
+    """The same run exported through the CLI with `--runtime openvino` (read-only)."""
+    from click.testing import CliRunner
+
+    from edgetraj.cli import cli
+
+    out = tmp_path_factory.mktemp("export-openvino") / "export"
+    res = CliRunner().invoke(cli, ["export", "--run", str(trained_run), "--out", str(out),
+                                   "--calib-samples", "16", "--runtime", "openvino"])
+    assert res.exit_code == 0, res.output
+    return out

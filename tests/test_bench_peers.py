@@ -221,6 +221,24 @@ def test_openvino_compiles_static_shapes_and_infers_on_shared_tensors(models):
 
 
 @needs_openvino
+def test_openvino_rows_carry_the_runtimes_own_time_of_each_call(models):
+    """bench's OpenVINO row also gives request.latency's p50 (what benchmark_app reports:
+    the time inside OpenVINO), one value per call, and the Python call's share beside it."""
+    r = run_bench([], threads=1, openvino=[models["step.int8"]], **FAST)
+    (row,) = r["models"]
+    assert 0 < row["runtime_own_p50_ms"] < row["p50_ms"]
+    assert row["call_overhead_p50_ms"] == pytest.approx(row["p50_ms"] - row["runtime_own_p50_ms"])
+    from edgetraj.bench.ov_runner import openvino_runner
+
+    runner = openvino_runner(models["model.int8"], 1, 1, InputPool(1))
+    for i in range(3):
+        runner.step(i)
+    assert len(runner.own_ms) == 3 and all(v > 0 for v in runner.own_ms)
+    ort = run_bench([models["step.int8"]], threads=1, **FAST)["models"][0]
+    assert "runtime_own_p50_ms" not in ort  # ORT reports no time of its own
+
+
+@needs_openvino
 @pytest.mark.parametrize("name", ["window", "step"])
 def test_openvino_feeds_every_input_and_the_state_back_like_ort(sensitive_models, name):
     """On graphs whose outputs move with each input and state, OpenVINO's outputs over
@@ -249,6 +267,25 @@ def test_openvino_outputs_equal_ort_for_the_exported_models(models, name, atol):
                                                                           pool, False)),
                                atol=atol, rtol=1e-3)
     assert ov.info["model_kind"] == ("step" if name.startswith("step") else "window")
+
+
+@needs_openvino
+@pytest.mark.parametrize("name", ["model.int8", "step.int8"])
+def test_openvino_recipe_files_give_ort_outputs_on_openvino(openvino_exported_dir, name):
+    """`export --runtime openvino`'s INT8 files (static FC, float LSTM) on OpenVINO give the
+    same files' ORT outputs, and OpenVINO quantizes nothing at run time (the ORT recipe's
+    DynamicQuantizeMatMul becomes Convert nodes and an f32 FullyConnected there)."""
+    from edgetraj.bench.ov_runner import openvino_runner
+
+    path, pool = Path(openvino_exported_dir) / f"{name}.onnx", InputPool(1)
+    ov = openvino_runner(path, 1, 1, pool)
+    np.testing.assert_allclose(_outputs_of(ov), _outputs_of(window_runner(path, 1, 1, pool,
+                                                                          False)),
+                               atol=0.05, rtol=1e-3)
+    kernels = [(n.get_rt_info()["layerType"].astype(str),
+                n.get_rt_info()["primitiveType"].astype(str))
+               for n in ov.handle.compiled.get_runtime_model().get_ops()]
+    assert not [k for k in kernels if k[0] == "Convert"], kernels
 
 
 @needs_openvino

@@ -91,6 +91,41 @@ def test_lstm_and_fc_layers_are_dynamic_int8(exported_dir, trained_run):
         assert "head" in only and "lstm_cells" not in only, only
 
 
+def test_runtime_openvino_makes_every_int8_layer_static(openvino_exported_dir, exported_dir):
+    """--runtime openvino: no DynamicQuantize* contrib op (OpenVINO runs them in f32 or on
+    reference kernels); the FC layers are static QDQ, the LSTM float; export.json says which
+    runtime the files are for. The FP32 files are the ones --runtime ort writes."""
+    r = _report(openvino_exported_dir)
+    assert r["status"] == "ok", r["failure"]
+    assert r["quantization"]["runtime"] == {**r["quantization"]["runtime"], "name": "openvino",
+                                            "recipe_as_is": True}
+    assert r["quantization"]["fc"]["precision"] == "int8-static"
+    assert r["quantization"]["lstm"]["precision"] == "fp32"
+    for name in ("model.int8.onnx", "encoder.int8.onnx", "temporal.int8.onnx",
+                 "step.int8.onnx"):
+        nodes = r["files"][name]["nodes"]
+        assert not [op for op in nodes if "Dynamic" in op], (name, nodes)
+    assert r["files"]["model.int8.onnx"]["nodes"]["LSTM"] >= 1
+    assert r["optimized_graph"]["encoder.int8.onnx"]["float_compute_ops"] == []
+    ort = _report(exported_dir)
+    assert ort["quantization"]["runtime"]["name"] == "ort"
+    for name in ("model.fp32.onnx", "step.fp32.onnx"):
+        assert r["files"][name]["sha256"] == ort["files"][name]["sha256"]
+
+
+def test_fc_and_lstm_override_the_runtime_recipe(trained_run, tmp_path):
+    from edgetraj.export.pipeline import export_run
+
+    r = export_run(trained_run, tmp_path / "e", calib_samples=4, streaming=False,
+                   runtime="openvino", fc="dynamic")
+    assert r["quantization"]["fc"]["precision"] == "int8-dynamic"
+    assert r["quantization"]["lstm"]["precision"] == "fp32"  # from the recipe
+    assert r["quantization"]["runtime"]["recipe_as_is"] is False
+    with pytest.raises(EdgetrajError, match="--runtime: unknown runtime 'tvm'"):
+        export_run(trained_run, tmp_path / "f", runtime="tvm")
+    assert not (tmp_path / "f").exists()
+
+
 def test_every_conv_runs_as_an_int8_kernel(exported_dir):
     """What ORT runs (graph optimisation ALL): every conv of the FP32 file is a fused int8
     conv in the INT8 file, none is left on a generic float kernel, and the stem reads the

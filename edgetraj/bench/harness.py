@@ -31,6 +31,8 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from edgetraj.bench.e2e import e2e_runner, preprocess_runner
 from edgetraj.bench.environment import environment
 from edgetraj.bench.format import format_markdown, format_table
@@ -120,7 +122,7 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
     finally:
         restore_affinity(before)
     stats = [latency_stats(times[:, j], batch) for j in range(len(runners))]
-    results = [{"name": r.name, "kind": r.kind, **r.info, **s,
+    results = [{"name": r.name, "kind": r.kind, **r.info, **s, **_own_time(r, s, runs),
                 "ratio_p50": s["p50_ms"] / stats[0]["p50_ms"],
                 "ratio_per_round_median": per_round_ratio_median(times, j)}
                for j, (r, s) in enumerate(zip(runners, stats, strict=True))]
@@ -139,6 +141,15 @@ def run_bench(models: Sequence[str | os.PathLike] = (), threads: int = 2, warmup
         "memory": memory,
         "environment": {**environment(cores, threads), **pinned},
     }
+
+
+def _own_time(r: Runner, s: dict, runs: int) -> dict:
+    """The runtime's own p50 of the timed calls (OpenVINO: request.latency, what its
+    benchmark_app reports) and what the call around it adds to bench's p50."""
+    if not r.own_ms:
+        return {}
+    own = float(np.median(r.own_ms[-runs:]))
+    return {"runtime_own_p50_ms": own, "call_overhead_p50_ms": s["p50_ms"] - own}
 
 
 def _make_runners(models, openvino, pairs, extra, ort: dict,

@@ -46,13 +46,17 @@ from edgetraj.runtime.openvino_session import (  # the runtime's; bench times it
 )
 
 
-def _stepper(kind: str, req: OpenVINORequest, feeds: list[dict]):
+def _stepper(kind: str, req: OpenVINORequest, feeds: list[dict], own_ms: list):
     """`step(i)`: one run on pool entry i, returning the first output; a step model's next
-    state copied back into its state inputs (as the ORT step runner feeds its outputs back)."""
+    state copied back into its state inputs (as the ORT step runner feeds its outputs back).
+    Each run's own latency (request.latency, ms: what benchmark_app reports) goes to
+    `own_ms` (reading it costs ~1 us, inside the timed call)."""
     first = next(iter(req.outputs.values()))
+    request = req.request
     if kind != "step":
         def step(i: int):
             req.run(feeds[i])
+            own_ms.append(request.latency)
             return first
         return step
     h_in, c_in = req.inputs["state_h"], req.inputs["state_c"]
@@ -60,6 +64,7 @@ def _stepper(kind: str, req: OpenVINORequest, feeds: list[dict]):
 
     def step_with_state(i: int):
         req.run(feeds[i])
+        own_ms.append(request.latency)
         np.copyto(h_in, h_out)
         np.copyto(c_in, c_out)
         return first
@@ -91,9 +96,9 @@ def openvino_runner(path, threads: int, batch: int, pool: InputPool, hint: str =
     req = OpenVINORequest(compiled, feeds[0])
     if kind == "step":  # the state is not fed from the pool: it lives in the request's inputs
         feeds = [{k: v for k, v in f.items() if not k.startswith("state_")} for f in feeds]
-    name = Path(source).name
+    name, own_ms = Path(source).name, []
     return Runner(f"openvino {'step ' if kind == 'step' else ''}{name}", "openvino",
-                  _stepper(kind, req, feeds), {
+                  _stepper(kind, req, feeds, own_ms), {
                       "path": str(source), "runtime": "openvino", "model_kind": kind,
                       "shapes_from": str(path),
                       "input_shapes": {k: [int(d) for d in i.get_shape()] for i in
@@ -104,4 +109,4 @@ def openvino_runner(path, threads: int, batch: int, pool: InputPool, hint: str =
                               "start_async() + wait() without inputs",
                       **{k.lower(): compiled_property(compiled, k) for k in CONFIG_KEYS},
                       "settle_after_ms": OPENVINO_SETTLE_S * 1e3},
-                  settle_s=OPENVINO_SETTLE_S, handle=req)
+                  settle_s=OPENVINO_SETTLE_S, handle=req, own_ms=own_ms)

@@ -32,6 +32,9 @@ class Runner:
     # the runtime object behind `step` (a session, an infer request, a Predictor), for
     # tests and callers that inspect how it runs; never used by the timing loop
     handle: object = None
+    # the runtime's own time of each call, if it measures one (OpenVINO's request.latency,
+    # what its benchmark_app reports), appended by `step`: ms, warm-up calls included
+    own_ms: list | None = None
 
 
 def current_rss_mb() -> float:

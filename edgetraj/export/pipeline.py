@@ -94,15 +94,17 @@ def _versions() -> dict:
 
 def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samples: int = 128,
                calibration: str = "minmax", per_channel: bool = True,
-               max_ade_increase: float = 0.02, streaming: bool = True, *, lstm: str = "dynamic",
-               fc: str = "dynamic", threads: int = 2, gemm_convs: bool = False,
-               target: str = HOST, log=None) -> dict:
+               max_ade_increase: float = 0.02, streaming: bool = True, *, lstm: str | None = None,
+               fc: str | None = None, runtime: str = "ort", threads: int = 2,
+               gemm_convs: bool = False, target: str = HOST, log=None) -> dict:
     """Export a run folder; returns the content of export.json.
 
     The accuracy gate never raises: a failing INT8 model is written and marked
     `"status": "failed"` in export.json (the CLI exits 3 on it; the user decides).
     `gemm_convs` opts into the AMX-INT8 conv rewrite (`onnx_passes.gemm_path_convs`): faster
     for a runtime on one thread, slower on two with spinning off (docs/export.md).
+    `runtime` ("ort" or "openvino", quantize.RUNTIME_RECIPES) chooses `fc` and `lstm` where
+    they are None: the INT8 files are made for that runtime (both run on either).
     `target`: "host" (this CPU's INT8 recipe, ONNX only) or a device profile name, whose
     `int8_recipe` the ONNX INT8 files follow; an Ethos-U profile also gets full-INT8 TFLite
     files of the window, encoder and step, gated like the ONNX INT8 ones and compiled by Vela
@@ -111,6 +113,7 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
     say = log or (lambda m: None)
     t_start = time.perf_counter()
     run, out = Path(run), Path(out)
+    fc, lstm = _runtime_choices(runtime, fc, lstm)
     _check_options(out, calib_samples, calibration, fc, lstm)
     device = _target_device(target, int8)
     data, report = _load(run, calib_data, calib_samples, threads, say)
@@ -149,6 +152,7 @@ def export_run(run, out="export", int8: bool = True, calib_data=None, calib_samp
         if int8:
             recipe = _quantization(report, data, calibration, per_channel, lstm, fc, gemm_convs,
                                    device)
+            report["quantization"]["runtime"] = _runtime_record(runtime, fc, lstm)
             for row in rows:  # INT8: calibrate on the training split, quantize
                 if row.announce:
                     say(row.announce.format(windows=len(data.calib_idx),
@@ -235,6 +239,26 @@ def _artefact_names(table: list[Artefact]) -> list[str]:
     for stem in {r.stem for r in table}:
         names += [f"{stem}.int8.tflite"] + [f"{stem}.int8{s}" for s in VELA_FILES.values()]
     return names
+
+
+def _runtime_choices(runtime: str, fc: str | None, lstm: str | None) -> tuple[str, str]:
+    """(fc, lstm): as given, else the recipe of the runtime the INT8 files are made for."""
+    from edgetraj.export.quantize import RUNTIME_RECIPES
+
+    if runtime not in RUNTIME_RECIPES:
+        raise EdgetrajError(f"--runtime: unknown runtime {runtime!r} (one of "
+                            f"{', '.join(RUNTIME_RECIPES)})")
+    return fc or RUNTIME_RECIPES[runtime]["fc"], lstm or RUNTIME_RECIPES[runtime]["lstm"]
+
+
+def _runtime_record(runtime: str, fc: str, lstm: str) -> dict:
+    """export.json's quantization.runtime: what the INT8 files were made for, and whether
+    --fc/--lstm overrode its recipe."""
+    from edgetraj.export.quantize import RUNTIME_RECIPES
+
+    r = RUNTIME_RECIPES[runtime]
+    return {"name": runtime, "why": r["why"],
+            "recipe_as_is": (fc, lstm) == (r["fc"], r["lstm"])}
 
 
 def _check_options(out: Path, calib_samples: int, calibration: str, fc: str, lstm: str) -> None:

@@ -61,6 +61,19 @@ FC_CHOICES = {
                "docs/export.md, 'The INT8 recipe')",
     "static": "fully connected layers static QDQ (QGemm, calibrated ranges)",
 }
+# The runtime an INT8 file is made for (`export --runtime`) sets the FC and LSTM choices
+# unless they are given. OpenVINO runs ORT's DynamicQuantizeMatMul in f32 and
+# DynamicQuantizeLSTM on a reference kernel (benchmarks/results/profile_peers-xeon-amx.md),
+# so its files are all static QDQ with the LSTM float: 0.83-0.90x OpenVINO's FP32 on the
+# Xeon (AMX), where the ORT recipe is 1.21-1.25x (benchmarks/results/quant_peer-xeon-amx.md).
+RUNTIME_RECIPES = {
+    "ort": {"fc": "dynamic", "lstm": "dynamic",
+            "why": "ONNX Runtime: dynamic FC and LSTM (its fast DynamicQuantize kernels)"},
+    "openvino": {"fc": "static", "lstm": "fp32",
+                 "why": "OpenVINO: static QDQ FC layers (int8 kernels) and a float LSTM "
+                        "(bf16 where AMX is); OpenVINO runs the dynamic contrib ops in f32 "
+                        "or on reference kernels (docs/export.md, 'For OpenVINO')"},
+}
 # CPU flags that decide the int8 recipe (recorded in export.json).
 RELEVANT_FLAGS = ("sse4_1", "avx2", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni",
                   "amx_tile", "amx_int8", "amx_bf16", "avx512_bf16", "asimddp", "i8mm")
