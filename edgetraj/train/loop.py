@@ -24,16 +24,20 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file
-from safetensors.torch import save as save_tensors
 
 from edgetraj import __version__
-from edgetraj.atomic import write_bytes, write_json, write_text
+from edgetraj.atomic import write_json, write_text
 from edgetraj.config import Config, config_from_json, save_config
 from edgetraj.data.dataset import Dataset, check_finite, load_dataset
 from edgetraj.data.stops import stopping_windows
 from edgetraj.data.windows import Windows
 from edgetraj.errors import EdgetrajError, first_line
+from edgetraj.train.checkpoint import (
+    load_tensors,
+    optimizer_from_tensors,
+    optimizer_to_tensors,
+    save_state_dict,
+)
 from edgetraj.train.ddp import DataParallel
 from edgetraj.train.model import TrajectoryNet, build_model, count_parameters
 from edgetraj.train.run_folder import (
@@ -100,50 +104,6 @@ def batch_order(n_windows: int, batch_size: int, group: int, rng: np.random.Gene
     starts = rng.permutation(np.arange(0, n_windows, group))
     order = np.concatenate([np.arange(s, min(s + group, n_windows)) for s in starts])
     return [order[s:s + batch_size] for s in range(0, len(order), batch_size)]
-
-
-def _save_state_dict(sd: dict, path: Path) -> None:
-    """Write tensors as safetensors, atomically. Serialised in memory and written by Python,
-    so a full disk is an OSError naming `path` (safetensors' own writer raises a
-    SafetensorError that names nothing) and the file gets the usual permissions."""
-    data = save_tensors({k: v.contiguous() for k, v in sd.items()})
-    write_bytes(path, data)
-
-
-def _load_tensors(path: Path, what: str = "") -> dict:
-    """A safetensors file, or one line saying it is missing or damaged (`what`: why it was
-    needed, appended)."""
-    then = f"; {what}" if what else ""
-    if not path.is_file():
-        raise EdgetrajError(f"{path}: missing{then}")
-    try:
-        return load_file(str(path))
-    except Exception as e:  # safetensors raises its own error types for corrupt files
-        raise EdgetrajError(f"{path}: corrupt checkpoint, truncated or damaged "
-                            f"({str(e).splitlines()[0]}){then}") from None
-
-
-def _optimizer_to_tensors(opt: torch.optim.Optimizer) -> tuple[dict, dict]:
-    sd = opt.state_dict()
-    tensors, scalars = {}, {}
-    for pid, st in sd["state"].items():
-        for k, v in st.items():
-            if torch.is_tensor(v):
-                tensors[f"{pid}.{k}"] = v
-            else:
-                scalars[f"{pid}.{k}"] = v
-    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
-
-
-def _optimizer_from_tensors(opt, tensors: dict, meta: dict) -> None:
-    state: dict = {}
-    for key, v in tensors.items():
-        pid, k = key.split(".", 1)
-        state.setdefault(int(pid), {})[k] = v
-    for key, v in meta["scalars"].items():
-        pid, k = key.split(".", 1)
-        state.setdefault(int(pid), {})[k] = v
-    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
 
 
 def make_optimizer(model, cfg: Config):
@@ -315,8 +275,8 @@ def _resume_state(out: Path, model: TrajectoryNet, opt, rng: np.random.Generator
     check_same_data(out, st, sources)
     what = f"cannot resume from {out / STATE}"
     try:
-        model.load_state_dict(_load_tensors(out / "last.safetensors", what))
-        _optimizer_from_tensors(opt, _load_tensors(out / "optimizer.safetensors", what),
+        model.load_state_dict(load_tensors(out / "last.safetensors", what))
+        optimizer_from_tensors(opt, load_tensors(out / "optimizer.safetensors", what),
                                 st["optimizer"])
     except (RuntimeError, KeyError, ValueError, TypeError) as e:
         first = first_line(e)[:200]
@@ -437,14 +397,14 @@ def _end_epoch(out: Path, model: TrajectoryNet, opt, state: _Progress, epoch: in
     if score < state.best_val - 1e-6:
         state.best_val, state.best_epoch, state.stale = score, epoch, 0
         if write:
-            _save_state_dict(model.state_dict(), out / "model.safetensors")
+            save_state_dict(model.state_dict(), out / "model.safetensors")
     else:
         state.stale += 1
     if not write:
         return
-    _save_state_dict(model.state_dict(), out / "last.safetensors")
-    tensors, meta = _optimizer_to_tensors(opt)
-    _save_state_dict(tensors, out / "optimizer.safetensors")
+    save_state_dict(model.state_dict(), out / "last.safetensors")
+    tensors, meta = optimizer_to_tensors(opt)
+    save_state_dict(tensors, out / "optimizer.safetensors")
     _write_metrics(out / "metrics.csv", state.rows)
     write_json(out / STATE, {"epoch": epoch, "best_val": state.best_val,
                              "best_epoch": state.best_epoch, "stale": state.stale,
@@ -489,7 +449,7 @@ def load_run(run: str | Path) -> tuple[TrajectoryNet, Config, dict]:
     weights = run / "model.safetensors"
     if not weights.is_file():
         raise EdgetrajError(f"{weights}: missing (the run has not finished an epoch)")
-    sd = _load_tensors(weights)
+    sd = load_tensors(weights)
     model = build_model(cfg)
     try:
         model.load_state_dict(sd)
