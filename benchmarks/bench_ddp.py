@@ -106,11 +106,35 @@ def _one(rec: Path, out: Path, overrides: list[str], workers: int) -> dict:
             "set_up_s": round(wall - sum(seconds), 1)}
 
 
+def _independent(rec: Path, work: Path, overrides: list[str], n: int) -> dict:
+    """The control: `n` plain single-process trainings at once, each a fresh `edgetraj
+    train` process on its own run folder. With n = 2 their summed throughput is what any
+    2-process scheme can reach on this machine, all-reduces and duplicated frames aside;
+    n = 1 is the baseline in the same kind of process (the in-process run above shares the
+    benchmark's interpreter)."""
+    import subprocess
+
+    outs = [work / f"independent-{n}-{k}" for k in range(n)]
+    cmd = [sys.executable, "-m", "edgetraj.cli", "train", "--data", str(rec), "--quiet"]
+    for o in overrides:
+        cmd += ["--set", o]
+    procs = [subprocess.Popen(cmd + ["--out", str(o)], stdout=subprocess.DEVNULL)
+             for o in outs]
+    if any(p.wait() != 0 for p in procs):
+        raise RuntimeError("bench_ddp: an independent training failed")
+    steady = [statistics.median(_epoch_seconds(o)[1:]) for o in outs]
+    windows = json.loads((outs[0] / "run.json").read_text())["windows"]["train"]
+    return {"workers": " + ".join(["1"] * n) + " fresh process" + ("es" if n > 1 else ""),
+            "steady_epoch_s": [round(x, 2) for x in steady],
+            "windows_per_s": round(sum(windows / x for x in steady), 1)}
+
+
 def duplicated_frames(rec: Path, overrides: list[str], workers: int) -> dict:
     """Encoder passes of one epoch's batches: one process encodes each batch's unique frames
     once; `workers` ranks encode every frame their own windows use."""
     from edgetraj.config import load_config
     from edgetraj.data.dataset import load_dataset
+    from edgetraj.train.ddp import split_batch
     from edgetraj.train.loop import _epoch_batches
 
     cfg = load_config(None, overrides)
@@ -118,7 +142,8 @@ def duplicated_frames(rec: Path, overrides: list[str], workers: int) -> dict:
     one = ranks = 0
     for idx in _epoch_batches(tr, cfg, np.random.default_rng(cfg.train.seed)):
         one += len(np.unique(tr.frame_idx[idx]))
-        ranks += sum(len(np.unique(tr.frame_idx[s])) for s in np.array_split(idx, workers))
+        ranks += sum(len(np.unique(tr.frame_idx[s]))
+                     for s in split_batch(tr.frame_idx, idx, workers))
     return {"frames_one_process": one, "frames_all_ranks": ranks,
             "encoder_work_per_rank": round(ranks / workers / one, 3)}
 
@@ -136,9 +161,9 @@ def to_markdown(r: dict) -> str:
     for i, pair in enumerate(r["pairs"], 1):
         for x in pair:
             lines.append(f"| {i} | {x['workers']} | {x['windows_per_s']} | "
-                         f"{x['steady_epoch_s']} | {x['cores_got']} | "
-                         f"{x['cpu_ms_per_window']} | {x.get('ratio', '')} | {x['set_up_s']} | "
-                         f"{x['load_before']} / {x['load_after']} |")
+                         f"{x['steady_epoch_s']} | {x.get('cores_got', '')} | "
+                         f"{x.get('cpu_ms_per_window', '')} | {x.get('ratio', '')} | "
+                         f"{x.get('set_up_s', '')} | {x['load_before']} / {x['load_after']} |")
     d = r["duplication"]
     eff = r["cpu_efficiency"]
     lines += ["", f"**ratio {w} workers / 1 (goal >= {GOAL_RATIO}): {r['ratio']}** (median "
@@ -152,6 +177,12 @@ def to_markdown(r: dict) -> str:
               f"{d['frames_all_ranks']} by the {w} ranks together (a frame that windows on "
               f"two ranks use is encoded on both; each rank encodes "
               f"{d['encoder_work_per_rank']} of the one process's frames)."]
+    if r.get("control_ratio") is not None:
+        lines += ["", f"Control: two fresh single-process trainings at once reach "
+                  f"{r['control_ratio']}x one fresh process alone (median of the repeats): "
+                  f"the most any 2-process scheme gets on this machine, before DDP's "
+                  f"all-reduces and duplicated frames. Against that fresh process, "
+                  f"{w} workers reach {r['ratio_vs_fresh']}x."]
     return "\n".join(lines)
 
 
@@ -164,6 +195,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=50)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--md", type=Path, default=None)
+    ap.add_argument("--control", action="store_true",
+                    help="also time two independent single-process trainings at once")
     args = ap.parse_args(argv)
     from _fixtures import synthetic_recording
 
@@ -185,6 +218,16 @@ def main(argv=None) -> int:
             pair[1]["ratio"] = round(pair[1]["windows_per_s"] / pair[0]["windows_per_s"], 2)
             pair[1]["cpu_efficiency"] = round(pair[0]["cpu_ms_per_window"]
                                               / pair[1]["cpu_ms_per_window"], 3)
+            if args.control:
+                for n in (1, 2):
+                    load0 = _load()
+                    c = _independent(rec, work / f"control-{i}", overrides, n)
+                    c["load_before"], c["load_after"] = load0, _load()
+                    pair.append(c)
+                    print(f"repeat {i + 1}, control: {c}", file=sys.stderr, flush=True)
+                fresh = pair[2]["windows_per_s"]
+                pair[3]["ratio"] = round(pair[3]["windows_per_s"] / fresh, 2)
+                pair[1]["ratio_vs_fresh"] = round(pair[1]["windows_per_s"] / fresh, 2)
             pairs.append(pair)
         from edgetraj.config import load_config
         from edgetraj.data.dataset import load_dataset
@@ -196,6 +239,11 @@ def main(argv=None) -> int:
               "ratio": round(statistics.median(p[1]["ratio"] for p in pairs), 2),
               "cpu_efficiency": round(statistics.median(p[1]["cpu_efficiency"]
                                                         for p in pairs), 3),
+              "control_ratio": round(statistics.median(p[3]["ratio"] for p in pairs), 2)
+              if args.control else None,
+              "ratio_vs_fresh": round(statistics.median(p[1]["ratio_vs_fresh"]
+                                                        for p in pairs), 2)
+              if args.control else None,
               "goal_ratio": GOAL_RATIO, "duplication": dup, "machine": _cpu(),
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     md = to_markdown(result)

@@ -122,6 +122,14 @@ class _SharedForward(nn.Module):
         return self.net.forward_shared(frames, index, odometry)
 
 
+def split_batch(frame_idx: np.ndarray, idx: np.ndarray, world: int) -> list[np.ndarray]:
+    """Global batch `idx` in `world` contiguous shards, in order of the windows' first
+    frames: overlapping windows land on one rank, so few frames are encoded on two (split
+    in random order, each of 2 ranks encoded 0.575 of the one process's frames:
+    docs/scale.md). The batch's mean loss does not depend on the order."""
+    return np.array_split(idx[np.argsort(frame_idx[idx, 0], kind="stable")], world)
+
+
 @dataclass
 class DataParallel:
     """This process's rank among `world` ranks of an initialised gloo process group."""
@@ -158,15 +166,12 @@ class DataParallel:
         """The smallest global batch trained on: every rank gets a window, BN two frames."""
         return max(2, self.world)
 
-    def shard(self, idx: np.ndarray) -> np.ndarray:
-        return np.array_split(idx, self.world)[self.rank]
-
     def prepare_batch(self, frame_idx: np.ndarray, idx: np.ndarray,
                       window_weights: np.ndarray | None) -> tuple[np.ndarray, float]:
         """This rank's windows of global batch `idx`, and the factor its mean loss is scaled
         by. Sets the BN weights of its unique frames (sorted, as batch_tensors orders them):
         1 / the number of ranks whose windows use that frame."""
-        shards = np.array_split(idx, self.world)
+        shards = split_batch(frame_idx, idx, self.world)
         holders: dict[int, int] = {}
         for s in shards:
             for f in np.unique(frame_idx[s]):
