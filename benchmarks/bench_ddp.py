@@ -154,7 +154,8 @@ def to_markdown(r: dict) -> str:
     w = r["workers"]
     lines = [f"CPU: {cpu['cpu']}, {cpu['cores']} cores; flags: {flags}", "",
              f"{r['frames']} frames, {r['train_windows']} train windows, batch "
-             f"{r['batch_size']}, {r['epochs']} epochs, 1 torch thread per worker", "",
+             f"{r['batch_size']}, {r['epochs']} epochs, 1 torch thread per worker"
+             + (f"; --set {' '.join(r['overrides'])}" if r.get("overrides") else ""), "",
              "| repeat | workers | windows/s | epoch s | cores got | CPU ms per window | "
              "ratio | set-up s (Ray, workers) | load before / after |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -195,13 +196,16 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=50)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--md", type=Path, default=None)
+    ap.add_argument("--set", dest="overrides", action="append", default=[],
+                    metavar="SECTION.FIELD=VALUE", help="a config override for every run, "
+                    "e.g. train.ddp_batchnorm=local (repeatable)")
     ap.add_argument("--control", action="store_true",
                     help="also time two independent single-process trainings at once")
     args = ap.parse_args(argv)
     from _fixtures import synthetic_recording
 
     overrides = [f"train.epochs={args.epochs}", f"train.batch_size={args.batch_size}",
-                 "train.threads=1", "train.patience=1000"]
+                 "train.threads=1", "train.patience=1000", *args.overrides]
     pairs = []
     with tempfile.TemporaryDirectory(prefix="edgetraj-bench-ddp-") as tmp:
         work = Path(tmp)
@@ -235,6 +239,7 @@ def main(argv=None) -> int:
         windows = len(load_dataset([rec], load_config(None, overrides).data,
                                    progress=False).split("train"))
     result = {"frames": args.frames, "epochs": args.epochs, "batch_size": args.batch_size,
+              "overrides": args.overrides,
               "workers": args.workers, "train_windows": windows, "pairs": pairs,
               "ratio": round(statistics.median(p[1]["ratio"] for p in pairs), 2),
               "cpu_efficiency": round(statistics.median(p[1]["cpu_efficiency"]

@@ -132,6 +132,11 @@ class TrainConfig:
     # encoder_passes, host-independent) reach this many: runs of different settings compared
     # at equal cost (docs/results.md, "Window groups"). 0 = no budget (epochs and patience).
     encoder_pass_budget: int = 0
+    # With `train --workers N` (DDP): "synced" normalises each BatchNorm with the global
+    # batch's statistics, so the gradients are the one process's; "local" uses each rank's
+    # own batch (torch DDP's default), rank 0's running statistics broadcast before each
+    # forward: 1.74x one worker on 2 cores against 1.52x for synced (docs/scale.md).
+    ddp_batchnorm: str = "synced"
 
 
 @dataclass
@@ -286,6 +291,7 @@ def validate(cfg: Config) -> None:
         (t.target_norm in ("per_output", "shared"), "train.target_norm must be per_output or shared"),
         (t.lr_schedule in ("constant", "cosine"), "train.lr_schedule must be constant or cosine"),
         (t.optimizer in ("adam", "nadam"), "train.optimizer must be adam or nadam"),
+        (t.ddp_batchnorm in ("synced", "local"), "train.ddp_batchnorm must be synced or local"),
     ]
     for ok, msg in checks:
         if not ok:

@@ -177,6 +177,7 @@ from edgetraj.train.ddp import DataParallel
 from edgetraj.train.loop import _normalise_targets, batch_loss, batch_tensors
 from edgetraj.train.model import build_model
 rank, world, rec, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
+batchnorm = sys.argv[6]
 dist.init_process_group("gloo", rank=rank, world_size=world)
 cfg = tiny_config("model.fc_dropout=0", "model.lstm_dropout=0", "train.threads=1")
 torch.manual_seed(0)
@@ -189,7 +190,9 @@ rng = np.random.default_rng(1)
 idx = rng.permutation(len(tr))[:15]             # 8/7 windows on two ranks
 weights = rng.uniform(0.5, 2.0, len(tr)).astype(np.float32)  # stop-weighted windows
 ddp = DataParallel(rank, world)
-net = ddp.wrap(model)
+net = ddp.wrap(model, batchnorm)
+assert {type(m).__name__ for m in model.modules() if "BatchNorm" in type(m).__name__} == (
+    {"SyncedBatchNorm2d"} if batchnorm == "synced" else {"BatchNorm2d"})
 model.train()
 mine, scale = ddp.prepare_batch(tr.frame_idx, idx, weights)
 frames, index, odo, target = batch_tensors(ds, tr, mine)
@@ -202,11 +205,11 @@ dist.destroy_process_group()
 """
 
 
-def _gradient(rec, out: Path, world: int, port: int) -> dict:
+def _gradient(rec, out: Path, world: int, port: int, batchnorm: str = "synced") -> dict:
     env = os.environ | {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port),
                         "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     procs = [subprocess.Popen([sys.executable, "-c", _GRADIENT, str(r), str(world), str(rec),
-                               str(out), str(Path(__file__).parent)], env=env,
+                               str(out), str(Path(__file__).parent), batchnorm], env=env,
                               stderr=subprocess.PIPE, text=True) for r in range(world)]
     for p in procs:
         _, err = p.communicate(timeout=300)
@@ -228,6 +231,30 @@ def test_a_global_batch_on_two_ranks_has_one_ranks_gradient(synthetic_recording,
            if k != "encoder.stem.bias"
            and not np.allclose(two[k], one[k], rtol=1e-4, atol=1e-4 * np.abs(one[k]).max())}
     assert not bad, bad
+
+
+def test_local_batchnorm_normalises_each_rank_on_its_own_windows(synthetic_recording,
+                                                                  tmp_path):
+    """train.ddp_batchnorm = local (the faster DDP, docs/scale.md): plain BatchNorm2d on each
+    rank (the script asserts the module types), whose statistics are its own half of the
+    global batch's: rank 0's running means after one step are its half's, not the batch's
+    (~0.5 % apart on these homogeneous frames), while on one rank they are the synced
+    layer's to rounding (the two kernels, ~5e-5 apart)."""
+    from edgetraj.config import load_config
+
+    port = 29900 + os.getpid() % 50
+    one = _gradient(synthetic_recording, tmp_path / "one.safetensors", 1, port, "local")
+    two = _gradient(synthetic_recording, tmp_path / "two.safetensors", 2, port + 1, "local")
+    synced = _gradient(synthetic_recording, tmp_path / "s.safetensors", 1, port + 2)
+    means = [k for k in one if k.endswith("running_mean")]
+
+    def rel(a):  # the largest difference to one rank's, relative to the layer's scale
+        return max(float(np.abs(a[k] - one[k]).max() / np.abs(one[k]).max()) for k in means)
+
+    assert means and rel(synced) < 1e-3
+    assert rel(two) > 20 * rel(synced), (rel(two), rel(synced))
+    with pytest.raises(Exception, match="train.ddp_batchnorm must be synced or local"):
+        load_config(None, ["train.ddp_batchnorm=global"])
 
 
 def test_synced_batchnorm_is_batchnorm_on_one_rank(tmp_path):

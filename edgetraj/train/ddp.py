@@ -147,15 +147,19 @@ class DataParallel:
         """Rank 0 writes the run folder; the others compute the same numbers."""
         return self.rank == 0
 
-    def wrap(self, model: nn.Module) -> nn.Module:
-        """Swap the model's BatchNorm2d for SyncedBatchNorm2d (in place: its state_dict stays
-        what build_model's loads) and return a DDP module whose forward is forward_shared."""
+    def wrap(self, model: nn.Module, batchnorm: str = "synced") -> nn.Module:
+        """A DDP module whose forward is forward_shared. batchnorm "synced": the model's
+        BatchNorm2d swapped for SyncedBatchNorm2d (in place: its state_dict stays what
+        build_model's loads), so the buffers (BN statistics, target normalisation) stay
+        equal on every rank without a broadcast. "local": each rank normalises with its own
+        batch, and rank 0's buffers are broadcast before each forward (torch's default)."""
+        if batchnorm == "local":
+            return nn.parallel.DistributedDataParallel(_SharedForward(model),
+                                                       broadcast_buffers=True)
         for mod in model.modules():
             if type(mod) is nn.BatchNorm2d:
                 mod.__class__ = SyncedBatchNorm2d
                 mod.frame_weights = self._weights
-        # the buffers (BN statistics, target normalisation) stay equal on every rank: no
-        # broadcast of rank 0's before each forward
         return nn.parallel.DistributedDataParallel(_SharedForward(model),
                                                    forward_sync_buffers=False)
 

@@ -169,7 +169,7 @@ def train_in_folder(folder: RunFolder, data_paths, cfg: Config, progress: bool, 
     if folder.resuming:
         state = _resume_state(out, model, opt, rng, ds.sources, log,
                               lambda: _epoch_batches(tr, cfg, rng))
-    net = model if ddp is None else ddp.wrap(model)
+    net = model if ddp is None else ddp.wrap(model, cfg.train.ddp_batchnorm)
     run = {
         "edgetraj_version": __version__, "torch_version": torch.__version__,
         # where each table sits from the run folder too: found again if both moved together
