@@ -49,8 +49,15 @@ def one_and_two(synthetic_recording, tmp_path_factory):
     base = tmp_path_factory.mktemp("ddp")
     train_tiny(synthetic_recording, base / "one", *SAME_CURVE)
     epochs = []
-    run = train_ddp([synthetic_recording], base / "two", tiny_config(*SAME_CURVE), workers=2,
-                    log=lambda m: None, on_epoch=epochs.append)
+    # relative --data and --out, as a user types them: the Ray workers run in another cwd
+    cwd = os.getcwd()
+    os.chdir(base)
+    try:
+        run = train_ddp([os.path.relpath(synthetic_recording, base)], "two",
+                        tiny_config(*SAME_CURVE), workers=2, log=lambda m: None,
+                        on_epoch=epochs.append)
+    finally:
+        os.chdir(cwd)
     return base / "one", base / "two", run, epochs
 
 
@@ -80,7 +87,9 @@ def test_the_run_folder_is_the_single_process_format(one_and_two):
     assert sorted(p.name for p in two.iterdir()) == sorted(p.name for p in one.iterdir())
     model, cfg, meta = load_run(two)  # what export, evaluate and report read
     assert cfg.to_dict() == tiny_config(*SAME_CURVE).to_dict()
-    assert meta["best_epoch"] == json.loads((one / "run.json").read_text())["best_epoch"]
+    one_meta = json.loads((one / "run.json").read_text())
+    assert meta["best_epoch"] == one_meta["best_epoch"]
+    assert meta["sources"] == one_meta["sources"]
     assert type(model.encoder.stem_act[0]).__name__ == "BatchNorm2d"
 
 

@@ -63,6 +63,10 @@ def train_ddp(data_paths, out: str | Path, cfg: Config, workers: int = 2,
     trainable_splits(load_dataset(list(data_paths), cfg.data, progress=False,
                                   mine=list(mine)), cfg)
     folder, cfg = open_run_folder(Path(out), cfg, resume, log)
+    # Ray Train's workers do not run in this process's cwd: a relative --data, --mine or
+    # --out would be another folder there, or none
+    data_paths = [Path(p).resolve() for p in data_paths]
+    mine = [Path(p).resolve() for p in mine]
     # Ray starts its workers at nice 15 (RayConfig worker_niceness): on a shared machine the
     # training ranks then get what nice-0 jobs leave, where one process trains at nice 0.
     # An embedded Ray's raylet reads this when it starts; a cluster keeps its own setting.
@@ -77,8 +81,9 @@ def train_ddp(data_paths, out: str | Path, cfg: Config, workers: int = 2,
                     f"has {session.cpus} CPUs")
             trainer = trainer_cls(
                 _worker_loop,
-                train_loop_config={"data": [str(p) for p in data_paths], "mine": list(mine),
-                                   "cfg": cfg.to_dict(), "out": str(folder.path)},
+                train_loop_config={"data": [str(p) for p in data_paths],
+                                   "mine": [str(p) for p in mine],
+                                   "cfg": cfg.to_dict(), "out": str(folder.path.resolve())},
                 torch_config=torch_config(backend="gloo"),
                 scaling_config=scaling_config(num_workers=workers, use_gpu=False,
                                               resources_per_worker={"CPU": cfg.train.threads}),
