@@ -114,9 +114,9 @@ def _streaming_option(help: str, multiple: bool = False):
 
 
 @cli.command()
-@click.option("--data", "data", required=True, type=click.Path(), metavar="REC",
+@click.option("--data", "data", required=True, multiple=True, type=click.Path(), metavar="REC",
               help="Recording folder, annotation table or dataset folder (every drive) to "
-                   "inspect.")
+                   "inspect; repeat for several (then --json gives a list).")
 @click.option("--quick", is_flag=True,
               help="Decode a sample of about 50 frames instead of every frame (the headers "
                    "of all images are still read).")
@@ -126,18 +126,18 @@ def inspect(data, quick, as_json):
     from edgetraj.data.inspect_recording import format_inspection, inspect_recording
     from edgetraj.data.manifest import expand_recordings, is_dataset
 
-    if not is_dataset(data):
-        report = inspect_recording(data, quick=quick)
+    if len(data) == 1 and not is_dataset(data[0]):
+        report = inspect_recording(data[0], quick=quick)
         _print_result(report, as_json, format_inspection)
         if not report["usable"]:
             raise EdgetrajError(f"{report['table']}: not usable: {report['fatal'][0]}")
         return
-    reports = [inspect_recording(p, quick=quick) for p in expand_recordings([data])]
+    reports = [inspect_recording(p, quick=quick) for p in expand_recordings(list(data))]
     _print_result(reports, as_json, lambda rs: "\n\n".join(format_inspection(r) for r in rs))
     bad = [r for r in reports if not r["usable"]]
     if bad:
-        raise EdgetrajError(f"{data}: {len(bad)} of {len(reports)} drives not usable, first "
-                            f"{bad[0]['table']}: {bad[0]['fatal'][0]}")
+        raise EdgetrajError(f"{', '.join(data)}: {len(bad)} of {len(reports)} drives not "
+                            f"usable, first {bad[0]['table']}: {bad[0]['fatal'][0]}")
 
 
 @cli.command()

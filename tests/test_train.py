@@ -256,6 +256,14 @@ def test_inspect_cli(reference_table, synthetic_recording, tmp_path):
     bad.write_text("\n".join([lines[0], lines[2], lines[1]] + lines[3:]) + "\n")
     r = runner.invoke(cli, ["inspect", "--data", str(bad)])
     assert r.exit_code == 2 and "time not increasing" in r.output
+    # repeated --data: every recording is inspected (click would otherwise keep the last)
+    r = runner.invoke(cli, ["inspect", "--data", str(reference_table), "--data",
+                            str(synthetic_recording), "--json"])
+    assert r.exit_code == 0, r.output
+    assert [rep["frames"] for rep in json.loads(r.output)] == [60, 80]
+    r = runner.invoke(cli, ["inspect", "--data", str(synthetic_recording), "--data", str(bad)])
+    assert r.exit_code == 2 and "1 of 2 drives not usable" in r.output
+    assert "time not increasing" in r.output.strip().splitlines()[-1]
 
 
 def test_shared_frames_forward_equals_plain_forward(trained_run, synthetic_recording):
