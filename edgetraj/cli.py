@@ -96,6 +96,17 @@ _run_option = click.option("--run", "run", required=True, type=click.Path(), met
 _recordings_option = click.option(
     "--data", "data", multiple=True, required=True, type=click.Path(), metavar="REC",
     help="Recording folder or annotation table; repeat for several.")
+
+
+def _one_recording(ctx, param, value):
+    """For an option that takes one recording: repeated, click would keep the last one
+    silently (train's --data repeats, so users do repeat it)."""
+    if len(value) > 1:
+        raise EdgetrajError(f"{param.opts[0]} given {len(value)} times: {ctx.info_name} takes "
+                            "one recording")
+    return value[0] if value else None
+
+
 _set_option = click.option("--set", "overrides", multiple=True, metavar="SECTION.FIELD=VALUE",
                            help="Override one config field, e.g. --set model.lstm_layers=3 "
                                 "(repeatable).")
@@ -150,8 +161,8 @@ def inspect(data, quick, as_json):
 @click.option("--openvino", "openvino", multiple=True, type=click.Path(), metavar="MODEL.onnx",
               help="Also time this ONNX file with OpenVINO (extra 'bench'; skipped if absent; "
                    "repeatable).")
-@click.option("--data", type=click.Path(), default=None, metavar="REC",
-              help="Feed real frames of this recording instead of fixed-seed tensors.")
+@click.option("--data", type=click.Path(), multiple=True, callback=_one_recording,
+              metavar="REC", help="Feed real frames of this recording instead of fixed-seed tensors.")
 @click.option("--threads", type=int, default=2, show_default=True,
               help="Cores to pin to (the first N allowed) and intra-op threads.")
 @click.option("--warmup", type=int, default=50, show_default=True, help="Untimed rounds.")
@@ -270,7 +281,8 @@ def budget_cmd(model, streaming, device, fps, batch, dims, per_layer, allow_unkn
               help="Folder to write the ONNX models and export.json to.")
 @_int8_option("Also write INT8 models (static QDQ) and judge them with the accuracy gate; "
               "--no-int8: FP32 only.")
-@click.option("--calib-data", type=click.Path(), default=None, metavar="REC",
+@click.option("--calib-data", type=click.Path(), multiple=True, callback=_one_recording,
+              metavar="REC",
               help="Recording for calibration and the gate (default: the run's recordings).")
 @click.option("--calib-samples", type=int, default=128, show_default=True,
               help="Training-split windows to calibrate on.")
@@ -325,7 +337,8 @@ def export(run, out, int8, calib_data, calib_samples, calibration, per_channel,
               help="Exported window or step model, e.g. export/model.int8.onnx.")
 @_streaming_option("Use this encoder + temporal head pair instead of --model (one encoder "
                    "run per frame).")
-@click.option("--data", required=True, type=click.Path(), metavar="REC",
+@click.option("--data", required=True, type=click.Path(), multiple=True,
+              callback=_one_recording, metavar="REC",
               help="Recording folder or annotation table to predict on.")
 @click.option("--out", default="predictions", show_default=True, type=click.Path(),
               help="Output folder (predictions.json/.csv, frames/*.png, predictions.mp4).")

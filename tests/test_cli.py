@@ -227,3 +227,16 @@ def test_predict_json_of_a_nan_model_is_strict_with_null(synthetic_recording, tm
     saved = strict_loads((out / "predictions.json").read_text())  # the file writer alike
     assert saved["metrics"]["ade_m"] is None
     assert saved["per_frame"][0]["pred"][0] == [None, None]
+
+
+@pytest.mark.parametrize("args", [
+    ["predict", "--model", "m.onnx", "--data", "a", "--data", "b"],
+    ["bench", "--model", "m.onnx", "--data", "a", "--data", "b"],
+    ["export", "--run", "run", "--calib-data", "a", "--calib-data", "b"],
+])
+def test_a_one_recording_option_given_twice_is_refused(args):
+    # click keeps the last of a repeated option silently; train's --data repeats, so users do
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 2, r.output
+    opt, verb = args[-2], args[0]
+    assert r.output.strip() == f"edgetraj: error: {opt} given 2 times: {verb} takes one recording"
