@@ -1,12 +1,15 @@
 """The main job end to end on the embedded default data, as a user would type it.
 
-    simulate (Level 1) -> inspect -> train (the recommended model, and the paper's
+    simulate (4 Level 1 drives) -> inspect -> train (the recommended model, and the paper's
     image-only one beside it) -> evaluate both -> export the recommended one (FP32 + INT8)
-    -> budget -> bench -> predict
+    -> budget -> bench -> predict (the first drive)
 
 The recommended model fuses the car's own speed and yaw rate and predicts a correction to a
 constant-curvature-and-acceleration extrapolation (docs/results.md): it is what we deploy.
 The paper's model sees images only; the demo shows it beside the other, on the same split.
+Both train on four drives (seeds 0-3): on one drive's 555 training windows the correction
+learns nothing that holds on validation and the model lost to its own prior
+(docs/results.md, "The demo as it ships").
 
 Each stage is the real `edgetraj` command in a subprocess. A user error or a crash (exit 2
 or 1) stops the script with that command's exit code; a failed verdict (exit 3: the INT8
@@ -31,6 +34,7 @@ EDGETRAJ = str(Path(sys.executable).with_name("edgetraj"))
 # Demo-sized training: the paper's ranges allow 10-40 epochs; 12 with early stopping fits
 # the 5-minute budget on 2 cores.
 TRAIN_SETTINGS = ["--set", "train.epochs=12", "--set", "train.patience=4"]
+SEEDS = (0, 1, 2, 3)  # one Level 1 drive each (1000 frames, ~10 s to simulate)
 # The model to deploy on a car with speed and yaw rate on its bus (README, docs/results.md).
 RECOMMENDED = ["--set", "model.odometry=true", "--set", "model.prior=cca",
                "--set", "model.standstill_speed=0.1", "--set", "train.target_norm=shared"]
@@ -58,21 +62,26 @@ def main() -> None:
     if OUT.exists():
         shutil.rmtree(OUT)
     OUT.mkdir(parents=True)
-    rec, run_dir, export, pred_dir = OUT / "level1", OUT / "run", OUT / "export", OUT / "predict"
+    # the first drive keeps the name the README's commands use
+    recs = [OUT / ("level1" if s == 0 else f"level1-seed{s}") for s in SEEDS]
+    rec, run_dir, export, pred_dir = recs[0], OUT / "run", OUT / "export", OUT / "predict"
+    data = [a for r in recs for a in ("--data", str(r))]
     paper_dir = OUT / "run-paper"
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
 
-    run("simulate", ["simulate", "--level", "1", "--out", str(rec), "--seed", "0"], timings)
-    insp = run("inspect", ["inspect", "--data", str(rec), "--json"], timings, capture_json=True)
-    run("train", ["train", "--data", str(rec), "--out", str(run_dir), *TRAIN_SETTINGS,
-                  *RECOMMENDED], timings)
-    ev = run("evaluate", ["evaluate", "--run", str(run_dir), "--data", str(rec), "--json",
-                          "--plot", str(OUT / "test_paths.png")], timings, capture_json=True)
-    run("train paper", ["train", "--data", str(rec), "--out", str(paper_dir), *TRAIN_SETTINGS],
+    for s, r in zip(SEEDS, recs, strict=True):
+        run(f"simulate {s}", ["simulate", "--level", "1", "--out", str(r), "--seed", str(s)],
+            timings)
+    timings = {"simulate": sum(timings.values())}
+    insp = run("inspect", ["inspect", *data, "--json"], timings, capture_json=True)
+    run("train", ["train", *data, "--out", str(run_dir), *TRAIN_SETTINGS, *RECOMMENDED],
         timings)
-    ev_paper = run("evaluate paper", ["evaluate", "--run", str(paper_dir), "--data", str(rec),
-                                      "--json"], timings, capture_json=True)
+    ev = run("evaluate", ["evaluate", "--run", str(run_dir), *data, "--json",
+                          "--plot", str(OUT / "test_paths.png")], timings, capture_json=True)
+    run("train paper", ["train", *data, "--out", str(paper_dir), *TRAIN_SETTINGS], timings)
+    ev_paper = run("evaluate paper", ["evaluate", "--run", str(paper_dir), *data, "--json"],
+                   timings, capture_json=True)
 
     exp = run("export", ["export", "--run", str(run_dir), "--out", str(export), "--json"],
               timings, capture_json=True)
@@ -91,10 +100,16 @@ def main() -> None:
     print("\n" + "=" * 72)
     print("edgetraj demo summary")
     print("=" * 72)
-    print(f"data      {insp['frames']} frames, {insp['duration_s']:.0f} s, "
-          f"{insp['path_length_m']:.0f} m driven, {insp['stops']} stops  ({rec})")
-    if insp.get("tags"):
-        print("          tags: " + ", ".join(f"{k} {v}" for k, v in insp["tags"].items() if v))
+    tags: dict[str, int] = {}
+    for i in insp:
+        for k, v in (i.get("tags") or {}).items():
+            tags[k] = tags.get(k, 0) + v
+    print(f"data      {len(insp)} drives, {sum(i['frames'] for i in insp)} frames, "
+          f"{sum(i['duration_s'] for i in insp):.0f} s, "
+          f"{sum(i['path_length_m'] for i in insp):.0f} m driven, "
+          f"{sum(i['stops'] for i in insp)} stops  ({OUT}/level1*)")
+    if tags:
+        print("          tags: " + ", ".join(f"{k} {v}" for k, v in tags.items() if v))
     print(f"model     {run_dir}: images + speed and yaw rate, a correction to the CCA "
           f"extrapolation (test windows: {ev['windows']})")
     print(f"          {'':40s} {'ADE m':>7s} {'FDE m':>7s} {'ARMSE m':>8s} {'AMAPE %':>8s}")
@@ -120,7 +135,7 @@ def main() -> None:
     print("latency   2 threads, batch 1, interleaved, p50 (ratio to FP32):")
     for m in bench["models"]:
         print(f"          {m['name']:50s} {m['p50_ms']:7.2f} ms  {m['ratio_p50']:.2f}x")
-    print(f"predict   {pr['predicted']} frames, INT8 ADE {pr['metrics']['ade_m']:.3f} m; "
+    print(f"predict   {rec.name}: {pr['predicted']} frames, INT8 ADE {pr['metrics']['ade_m']:.3f} m; "
           f"video {pred_dir / 'predictions.mp4'}")
     print("time      " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items())
           + f"; total {total:.0f} s")
