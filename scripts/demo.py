@@ -1,21 +1,23 @@
 """The main job end to end on the embedded default data, as a user would type it.
 
-    simulate (4 Level 1 drives) -> inspect -> train (the recommended model, and the paper's
+    simulate (Level 1) -> inspect -> train (the recommended model, and the paper's
     image-only one beside it) -> evaluate both -> export the recommended one (FP32 + INT8)
     -> budget -> bench -> predict (the first drive)
 
 The recommended model fuses the car's own speed and yaw rate and predicts a correction to a
 constant-curvature-and-acceleration extrapolation (docs/results.md): it is what we deploy.
 The paper's model sees images only; the demo shows it beside the other, on the same split.
-Both train on four drives (seeds 0-3): on one drive's 555 training windows the correction
-learns nothing that holds on validation and the model lost to its own prior
-(docs/results.md, "The demo as it ships").
+EDGETRAJ_DEMO_DRIVES=4 trains both on four drives (seeds 0-3): about 10 minutes, and
+then the recommended model beats every baseline. On the one default drive's 555 training
+windows its correction learns nothing that holds on validation, and it loses to
+kinematics from odometry (docs/results.md, "The demo as it ships").
 
 Each stage is the real `edgetraj` command in a subprocess. A user error or a crash (exit 2
 or 1) stops the script with that command's exit code; a failed verdict (exit 3: the INT8
 accuracy gate, over budget) is a result to show, so the script goes on, says so in the
 summary and exits 3 at the end. The summary is for a person to read.
-Everything goes under demo/ (recreated on every run). Takes about 5 minutes on 2 cores.
+Everything goes under demo/ (recreated on every run). Takes about 5 minutes on 2 cores
+(one drive).
 """
 
 from __future__ import annotations
@@ -34,7 +36,6 @@ EDGETRAJ = str(Path(sys.executable).with_name("edgetraj"))
 # Demo-sized training: the paper's ranges allow 10-40 epochs; 12 with early stopping fits
 # the 5-minute budget on 2 cores.
 TRAIN_SETTINGS = ["--set", "train.epochs=12", "--set", "train.patience=4"]
-SEEDS = (0, 1, 2, 3)  # one Level 1 drive each (1000 frames, ~10 s to simulate)
 # The model to deploy on a car with speed and yaw rate on its bus (README, docs/results.md).
 RECOMMENDED = ["--set", "model.odometry=true", "--set", "model.prior=cca",
                "--set", "model.standstill_speed=0.1", "--set", "train.target_norm=shared"]
@@ -58,23 +59,36 @@ def run(stage: str, args: list[str], timings: dict, capture_json: bool = False):
     return None
 
 
+def drive_seeds() -> tuple[int, ...]:
+    """One Level 1 drive per seed, 0..EDGETRAJ_DEMO_DRIVES-1 (1000 frames and ~10 s of
+    simulation each; the training time grows with them)."""
+    raw = os.environ.get("EDGETRAJ_DEMO_DRIVES", "1")
+    if not raw.isdigit() or not 1 <= int(raw) <= 32:
+        print(f"demo: EDGETRAJ_DEMO_DRIVES={raw!r}: expected a number of drives from 1 to 32",
+              file=sys.stderr)
+        sys.exit(2)
+    return tuple(range(int(raw)))
+
+
 def main() -> None:
+    seeds = drive_seeds()
     if OUT.exists():
         shutil.rmtree(OUT)
     OUT.mkdir(parents=True)
     # the first drive keeps the name the README's commands use
-    recs = [OUT / ("level1" if s == 0 else f"level1-seed{s}") for s in SEEDS]
+    recs = [OUT / ("level1" if s == 0 else f"level1-seed{s}") for s in seeds]
     rec, run_dir, export, pred_dir = recs[0], OUT / "run", OUT / "export", OUT / "predict"
     data = [a for r in recs for a in ("--data", str(r))]
     paper_dir = OUT / "run-paper"
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
 
-    for s, r in zip(SEEDS, recs, strict=True):
+    for s, r in zip(seeds, recs, strict=True):
         run(f"simulate {s}", ["simulate", "--level", "1", "--out", str(r), "--seed", str(s)],
             timings)
     timings = {"simulate": sum(timings.values())}
     insp = run("inspect", ["inspect", *data, "--json"], timings, capture_json=True)
+    insp = insp if isinstance(insp, list) else [insp]  # one drive: one report
     run("train", ["train", *data, "--out", str(run_dir), *TRAIN_SETTINGS, *RECOMMENDED],
         timings)
     ev = run("evaluate", ["evaluate", "--run", str(run_dir), *data, "--json",
@@ -104,7 +118,7 @@ def main() -> None:
     for i in insp:
         for k, v in (i.get("tags") or {}).items():
             tags[k] = tags.get(k, 0) + v
-    print(f"data      {len(insp)} drives, {sum(i['frames'] for i in insp)} frames, "
+    print(f"data      {len(insp)} drive{'s' * (len(insp) > 1)}, {sum(i['frames'] for i in insp)} frames, "
           f"{sum(i['duration_s'] for i in insp):.0f} s, "
           f"{sum(i['path_length_m'] for i in insp):.0f} m driven, "
           f"{sum(i['stops'] for i in insp)} stops  ({OUT}/level1*)")
