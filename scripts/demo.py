@@ -7,10 +7,11 @@
 The recommended model fuses the car's own speed and yaw rate and predicts a correction to a
 constant-curvature-and-acceleration extrapolation (docs/results.md): it is what we deploy.
 The paper's model sees images only; the demo shows it beside the other, on the same split.
-EDGETRAJ_DEMO_DRIVES=4 trains both on four drives (seeds 0-3): about 10 minutes, and
-then the recommended model beats every baseline. On the one default drive's 555 training
-windows its correction learns nothing that holds on validation, and it loses to
-kinematics from odometry (docs/results.md, "The demo as it ships").
+On the one default drive's 555 training windows the recommended model's correction learns
+nothing that holds on validation, and it loses to kinematics from odometry.
+EDGETRAJ_DEMO_DRIVES=4 trains both on four drives (seeds 0-3): about 13 minutes, and the
+recommended model then ties or beats the best baseline (docs/results.md, "The demo as it
+ships").
 
 Each stage is the real `edgetraj` command in a subprocess. A user error or a crash (exit 2
 or 1) stops the script with that command's exit code; a failed verdict (exit 3: the INT8
