@@ -91,6 +91,9 @@ import os, signal, sys
 import edgetraj.train.loop as loop
 from edgetraj.cli import main
 calls, sig = int(sys.argv[1]), getattr(signal, sys.argv[2])
+# a ctrl-C in a terminal: a shell without job control starts background jobs with SIGINT
+# ignored, and Python then installs no KeyboardInterrupt handler (a CI run started with &)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 original, seen = loop.batch_loss, [0]
 def batch_loss(*a, **k):
     seen[0] += 1
