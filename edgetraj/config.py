@@ -135,7 +135,7 @@ class TrainConfig:
     # With `train --workers N` (DDP): "synced" normalises each BatchNorm with the global
     # batch's statistics, so the gradients are the one process's; "local" uses each rank's
     # own batch (torch DDP's default), rank 0's running statistics broadcast before each
-    # forward: 1.74x one worker on 2 cores against 1.52x for synced (docs/scale.md).
+    # forward: faster on 2 cores, but no longer one process's curve (docs/scale.md).
     ddp_batchnorm: str = "synced"
 
 

@@ -64,8 +64,8 @@ FC_CHOICES = {
 # The runtime an INT8 file is made for (`export --runtime`) sets the FC and LSTM choices
 # unless they are given. OpenVINO runs ORT's DynamicQuantizeMatMul in f32 and
 # DynamicQuantizeLSTM on a reference kernel (benchmarks/results/profile_peers-xeon-amx.md),
-# so its files are all static QDQ with the LSTM float: 0.83-0.90x OpenVINO's FP32 on the
-# Xeon (AMX), where the ORT recipe is 1.21-1.25x (benchmarks/results/quant_peer-xeon-amx.md).
+# so its files are all static QDQ with the LSTM float: faster than OpenVINO's FP32 on an
+# AMX host, where the ORT recipe's files are slower than it (docs/export.md, "For OpenVINO").
 RUNTIME_RECIPES = {
     "ort": {"fc": "dynamic", "lstm": "dynamic",
             "why": "ONNX Runtime: dynamic FC and LSTM (its fast DynamicQuantize kernels)"},
