@@ -93,8 +93,11 @@ def test_the_run_folder_is_the_single_process_format(one_and_two):
     assert type(model.encoder.stem_act[0]).__name__ == "BatchNorm2d"
 
 
-# dropout on: a mask per rank, seeded per (seed, epoch, rank)
-WITH_DROPOUT = ("train.threads=1", "train.epochs=3")
+# dropout on: a mask per rank, seeded per (seed, epoch, rank). A tiny epoch takes ~0.2 s and
+# the driver sees a row up to POLL_S late, then needs seconds to stop Ray: with 3 epochs the
+# workers sometimes finished the run before the stop (a fresh-clone CI failed so); 30 leave
+# the stop well inside the run.
+WITH_DROPOUT = ("train.threads=1", "train.epochs=30")
 
 
 @pytest.fixture(scope="module")
@@ -113,8 +116,8 @@ def _same_run(part, full):
 
 def test_stopped_and_resumed_equals_uninterrupted(synthetic_recording, uninterrupted,
                                                   tmp_path):
-    """The driver is interrupted after epoch 1, which shuts Ray down with the workers in
-    epoch 2; --resume finishes the run."""
+    """The driver is interrupted at the first epoch it sees, which shuts Ray down with the
+    workers mid-run; --resume finishes the run."""
     part = tmp_path / "part"
 
     def stop(row):
@@ -124,7 +127,7 @@ def test_stopped_and_resumed_equals_uninterrupted(synthetic_recording, uninterru
         train_ddp([synthetic_recording], part, tiny_config(*WITH_DROPOUT), workers=2,
                   log=lambda m: None, on_epoch=stop)
     stopped_at = json.loads((part / "state.json").read_text())["epoch"]
-    assert stopped_at < 3
+    assert 1 <= stopped_at < 30
     train_ddp([synthetic_recording], part, tiny_config(*WITH_DROPOUT), workers=2,
               resume=True, log=lambda m: None)
     _same_run(part, uninterrupted)
