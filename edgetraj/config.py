@@ -17,6 +17,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from edgetraj.data.frames import RESIZES
 from edgetraj.errors import EdgetrajError
 
 
@@ -32,6 +33,10 @@ class DataConfig:
     # Model input: frames resized once from 800x600, keeping 4:3.
     image_width: int = 128
     image_height: int = 96
+    # How: "halvings" (area halvings, then one bilinear step) or "bilinear" (one bilinear
+    # step, a quarter of the cost on a camera frame, aliases fine texture): data/frames.py,
+    # and the trade-off in docs/results.md ("Preprocessing").
+    resize: str = "halvings"
     # 60/20/20 by contiguous time blocks; the recording is cut into `split_blocks` chunks,
     # each split 60/20/20 in time order, so every split sees the whole route while no window
     # straddles a boundary (windows that would are dropped: no leakage).
@@ -277,6 +282,7 @@ def validate(cfg: Config) -> None:
     checks = [
         (d.image_width % 16 == 0 and d.image_height % 16 == 0,
          "data.image_width and image_height must be multiples of 16"),
+        (d.resize in RESIZES, f"data.resize must be one of {', '.join(RESIZES)}"),
         (len(d.split) == 3 and abs(sum(d.split) - 1) < 1e-6 and min(d.split) > 0,
          "data.split must be three positive fractions summing to 1"),
         (len(m.conv_channels) == len(m.conv_strides), "model.conv_channels and conv_strides differ in length"),

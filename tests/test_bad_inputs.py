@@ -375,6 +375,8 @@ ROWS = [
     # 2. config values out of range, config files that are not config files
     Row("config-image-width-0", "train --data {rec} --out {ws}/run --set data.image_width=0",
         2, r"data.image_width must be >= 16 .*got 0", out="{ws}/run"),
+    Row("config-resize-unknown", "train --data {rec} --out {ws}/run --set data.resize=area",
+        2, r"data.resize must be one of halvings, bilinear", out="{ws}/run"),
     Row("config-threads-0", "train --data {rec} --out {ws}/run --set train.threads=0", 2,
         r"train.threads must be >= 1 .*got 0", out="{ws}/run"),
     Row("config-lr-negative", "train --data {rec} --out {ws}/run --set train.lr=-1", 2,

@@ -43,6 +43,25 @@ def test_entry_is_a_read_only_memmap_of_the_decoded_frames(synthetic_recording, 
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
 
+def test_each_resize_has_its_own_entry(synthetic_recording, tmp_path):
+    """data.resize is part of the key: a bilinear entry is never read as the halvings' one,
+    and a dataset of that config reads the bilinear bytes."""
+    rec = load_recording(synthetic_recording)
+    halvings, _ = ensure_entry(rec, W, H, root=tmp_path)
+    bilinear, built = ensure_entry(rec, W, H, root=tmp_path, resize="bilinear")
+    assert built and len(list(tmp_path.glob("*.npy"))) == 2
+    np.testing.assert_array_equal(bilinear[3], read_frame(rec.image_path(3), W, H,
+                                                          resize="bilinear"))
+    assert not np.array_equal(bilinear, halvings)
+    ds = load_dataset([synthetic_recording], tiny_config("data.resize=bilinear").data)
+    np.testing.assert_array_equal(ds.frames[5], read_frame(rec.image_path(5), *ds_size(ds),
+                                                           resize="bilinear"))
+
+
+def ds_size(ds) -> tuple[int, int]:
+    return ds.frames[0].shape[1], ds.frames[0].shape[0]
+
+
 def test_opening_an_entry_does_not_load_it(tmp_path):
     """RSS grows by the few blocks the check reads, not by the entry's size."""
     rec_dir = write_synthetic_recording(tmp_path / "big", n_frames=60, image_size=(800, 600))

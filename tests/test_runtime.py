@@ -539,6 +539,34 @@ def test_frame_preprocessor_gives_preprocess_frames_bytes_into_its_buffers(size)
         pre(np.zeros((100, 100, 3), np.uint8), "cam 3")
 
 
+def test_bilinear_resize_is_one_linear_step_and_a_model_trained_so_gets_it(tmp_path):
+    """data.resize = "bilinear": one INTER_LINEAR step; a file whose config says so is fed
+    those bytes by the Predictor (not the default halvings'), and files exported before the
+    option (no data.resize) keep the halvings."""
+    import cv2
+
+    from edgetraj.runtime.predictor import Predictor
+
+    frames = random_frames(N, seed=11)
+    lin = [preprocess_frame(f, W, H, resize="bilinear") for f in frames]
+    want = cv2.cvtColor(cv2.resize(frames[0], (W, H), interpolation=cv2.INTER_LINEAR),
+                        cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(lin[0], want)
+    assert not np.array_equal(lin[0], preprocess_frame(frames[0], W, H))  # not the halvings
+    cfg = _config()
+    cfg["data"]["resize"] = "bilinear"
+    p = Predictor(make_window_model(tmp_path / "bilinear.onnx", cfg=cfg))
+    assert p.resize == "bilinear"
+    for i, f in enumerate(frames):
+        p.push(f, 0.5 * i)
+    np.testing.assert_array_equal(p.models[0].inputs["frames"][0], np.stack(lin))
+    assert Predictor(make_window_model(tmp_path / "old.onnx")).resize == "halvings"
+    cfg["data"]["resize"] = "nearest"  # a file from a newer version, or edited
+    with pytest.raises(EdgetrajError, match="nearest.onnx: edgetraj.config data.resize: "
+                       "unknown resize 'nearest'"):
+        Predictor(make_window_model(tmp_path / "nearest.onnx", cfg=cfg))
+
+
 def test_step_push_on_bound_buffers_equals_plain_session_runs(exported_dir):
     """The Predictor's step model on bound buffers (frame preprocessed into the model's
     input, next state copied back) gives exactly what `sess.run` with the state fed back

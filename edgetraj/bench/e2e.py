@@ -64,13 +64,14 @@ def e2e_runner(model, threads: int, pool: InputPool, spinning: bool,
 
 
 def preprocess_runner(width: int, height: int, camera: tuple[int, int],
-                      pool: InputPool) -> Runner:
+                      pool: InputPool, resize: str = "halvings") -> Runner:
     """`preprocess_frame` alone on the same camera frames: the push's preprocessing share."""
     from edgetraj.data.frames import preprocess_frame
 
     frames = pool.camera_frames(camera[1], camera[0])
-    return Runner(f"preprocess_frame {camera[0]}x{camera[1]} -> {width}x{height}", "preprocess",
-                  lambda i: preprocess_frame(frames[i], width, height), {
-                      "function": "edgetraj.data.frames.preprocess_frame",
+    return Runner(f"preprocess_frame {camera[0]}x{camera[1]} -> {width}x{height}"
+                  + ("" if resize == "halvings" else f" ({resize})"), "preprocess",
+                  lambda i: preprocess_frame(frames[i], width, height, resize=resize), {
+                      "function": "edgetraj.data.frames.preprocess_frame", "resize": resize,
                       "camera_frame_shape": [camera[1], camera[0], 3],
                       "model_input_shape": [height, width, 3]})

@@ -207,9 +207,10 @@ def _add_e2e_runners(runners: list[Runner], e2e: list, ort: dict, runtime: str =
         runners.append(push)
         push_j = len(runners) - 1
         pred = push.handle
-        size = (pred.width, pred.height, pred.source_size)
+        size = (pred.width, pred.height, pred.source_size, pred.resize)
         if size not in preprocess:
-            runners.append(preprocess_runner(pred.width, pred.height, pred.source_size, pool))
+            runners.append(preprocess_runner(pred.width, pred.height, pred.source_size, pool,
+                                             pred.resize))
             preprocess[size] = len(runners) - 1
         triples.append((push_j, model_j, preprocess[size]))
     return triples

@@ -180,7 +180,7 @@ def load_dataset(paths, cfg: DataConfig, progress: bool = False, with_frames: bo
         w = make_windows(rec, cfg)
         if with_frames:
             _check_images(rec)
-            frames.append(load_frames(rec, *size, progress=progress))
+            frames.append(load_frames(rec, *size, progress=progress, resize=cfg.resize))
         parts.append(w)
         offsets.append(total)
         total += len(rec)
@@ -195,7 +195,8 @@ def load_dataset(paths, cfg: DataConfig, progress: bool = False, with_frames: bo
         w, rows = _mined_windows(rec, cfg)
         if with_frames:
             _check_images(rec)
-            frames.append(read_rows(rec, rows, *size, progress=progress))
+            frames.append(read_rows(rec, rows, *size, progress=progress,
+                                    resize=cfg.resize))
         parts.append(w)
         offsets.append(total)
         total += len(rows)

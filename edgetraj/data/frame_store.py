@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from edgetraj.data.frames import (
+    DEFAULT_RESIZE,
     FramePreprocessor,
     cache_dir,
     decode_frame,
@@ -66,10 +67,12 @@ def _code_fingerprint() -> str:
     return f"{STORE_VERSION}|cv2 {cv2.__version__}|" + hashlib.sha256(code.encode()).hexdigest()
 
 
-def entry_key(rec, width: int, height: int) -> str:
-    """The name of `rec`'s entry at width x height (see the module docstring)."""
+def entry_key(rec, width: int, height: int, resize: str = DEFAULT_RESIZE) -> str:
+    """The name of `rec`'s entry at width x height made by `resize` (see the module
+    docstring)."""
     h = hashlib.sha256()
-    h.update(f"{rec.table_path.resolve()}|{width}x{height}|{_code_fingerprint()}".encode())
+    h.update(f"{rec.table_path.resolve()}|{width}x{height}|{resize}|{_code_fingerprint()}"
+             .encode())
     h.update(rec.table_path.read_bytes())
     for name in rec.image_names:
         p = rec.root / name
@@ -113,7 +116,8 @@ def _exclusive(lock: Path) -> Iterator[None]:
         yield
 
 
-def _decode_into(out: np.ndarray, rec, width: int, height: int, progress: bool) -> None:
+def _decode_into(out: np.ndarray, rec, width: int, height: int, progress: bool,
+                 resize: str) -> None:
     idx = range(len(rec))
     if progress:
         from tqdm import tqdm
@@ -124,11 +128,12 @@ def _decode_into(out: np.ndarray, rec, width: int, height: int, progress: bool) 
         if first is None:
             img = decode_frame(rec.image_path(i), row=i)
             first = (img.shape[1], img.shape[0])
-        out[i] = read_frame(rec.image_path(i), width, height, row=i, first_size=first)
+        out[i] = read_frame(rec.image_path(i), width, height, row=i, first_size=first,
+                            resize=resize)
 
 
 def _build(rec, width: int, height: int, npy: Path, meta: Path, key: str,
-           progress: bool) -> None:
+           progress: bool, resize: str) -> None:
     """Decode every frame into a temporary .npy (mapped, so RAM holds no whole drive), make
     it durable, rename it into place, then commit the entry with its sidecar."""
     from edgetraj.atomic import atomic_path, write_json
@@ -137,7 +142,7 @@ def _build(rec, width: int, height: int, npy: Path, meta: Path, key: str,
     meta.unlink(missing_ok=True)  # the old entry is no longer whole from here on
     with atomic_path(npy) as tmp:
         arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=shape)
-        _decode_into(arr, rec, width, height, progress)
+        _decode_into(arr, rec, width, height, progress, resize)
         arr.flush()
         offset, nbytes = arr.offset, arr.nbytes
         del arr
@@ -145,15 +150,16 @@ def _build(rec, width: int, height: int, npy: Path, meta: Path, key: str,
             os.fsync(f.fileno())
         checksum = _sample_checksum(tmp, offset, nbytes)
     write_json(meta, {"version": STORE_VERSION, "key": key, "table": str(rec.table_path),
-                      "shape": list(shape), "bytes": offset + nbytes, "sample_sha256": checksum})
+                      "resize": resize, "shape": list(shape), "bytes": offset + nbytes, "sample_sha256": checksum})
 
 
 def ensure_entry(rec, width: int, height: int, progress: bool = False,
-                 root: str | os.PathLike | None = None) -> tuple[np.memmap, bool]:
+                 root: str | os.PathLike | None = None,
+                 resize: str = DEFAULT_RESIZE) -> tuple[np.memmap, bool]:
     """`rec`'s entry at width x height, mapped read-only, and whether this call built it.
 
     Raises OSError when the store cannot be written (the caller decides what then)."""
-    key = entry_key(rec, width, height)
+    key = entry_key(rec, width, height, resize)
     folder = store_dir(root)
     npy, meta = folder / f"{key}.npy", folder / f"{key}.json"
     shape = (len(rec), height, width, 3)
@@ -165,7 +171,7 @@ def ensure_entry(rec, width: int, height: int, progress: bool = False,
         arr = _open_valid(npy, meta, key, shape)  # built by another process while we waited
         if arr is not None:
             return arr, False
-        _build(rec, width, height, npy, meta, key, progress)
+        _build(rec, width, height, npy, meta, key, progress, resize)
     arr = _open_valid(npy, meta, key, shape)
     if arr is None:
         raise EdgetrajError(f"{npy}: frame store entry is damaged right after it was built "
@@ -173,35 +179,40 @@ def ensure_entry(rec, width: int, height: int, progress: bool = False,
     return arr, True
 
 
-def decode_frames(rec, width: int, height: int, progress: bool = False) -> np.ndarray:
+def decode_frames(rec, width: int, height: int, progress: bool = False,
+                  resize: str = DEFAULT_RESIZE) -> np.ndarray:
     """All frames of `rec` decoded into RAM (the path when no store can be written)."""
     out = np.empty((len(rec), height, width, 3), np.uint8)
-    _decode_into(out, rec, width, height, progress)
+    _decode_into(out, rec, width, height, progress, resize)
     return out
 
 
 def open_frames(rec, width: int, height: int, progress: bool = False,
-                root: str | os.PathLike | None = None) -> np.ndarray:
+                root: str | os.PathLike | None = None,
+                resize: str = DEFAULT_RESIZE) -> np.ndarray:
     """All frames of `rec` as (N, height, width, 3) uint8 RGB: a read-only np.memmap of its
     store entry, built on first use; decoded into RAM where the store is not writable (a
     read-only cache is slower, not wrong)."""
     try:
-        return ensure_entry(rec, width, height, progress=progress, root=root)[0]
+        return ensure_entry(rec, width, height, progress=progress, root=root,
+                            resize=resize)[0]
     except OSError:
-        return decode_frames(rec, width, height, progress=progress)
+        return decode_frames(rec, width, height, progress=progress, resize=resize)
 
 
 def read_rows(rec, rows, width: int, height: int, progress: bool = False,
-              root: str | os.PathLike | None = None) -> np.ndarray:
+              root: str | os.PathLike | None = None,
+              resize: str = DEFAULT_RESIZE) -> np.ndarray:
     """Frames `rows` of `rec` (K, height, width, 3) in RAM, read from its store entry: only
     those rows leave the disk. Where the store is not writable, only those rows are decoded."""
     rows = np.asarray(rows, dtype=np.int64)
     try:
-        return np.asarray(ensure_entry(rec, width, height, progress, root)[0][rows])
+        return np.asarray(ensure_entry(rec, width, height, progress, root, resize)[0][rows])
     except OSError:
         out = np.empty((len(rows), height, width, 3), np.uint8)
         for j, i in enumerate(rows):
-            out[j] = read_frame(rec.image_path(int(i)), width, height, row=int(i))
+            out[j] = read_frame(rec.image_path(int(i)), width, height, row=int(i),
+                                resize=resize)
         return out
 
 

@@ -9,8 +9,11 @@ must share one size (`decode_frame` callers compare against the first). Resizing
 is at least twice the target, then one bilinear step of less than 2x, where every source
 pixel still contributes. That is OpenCV's fast path: 800x600 -> 128x96 costs about a seventh
 of a direct INTER_AREA at the non-integer factor 6.25, and differs from it by 0.06 grey
-levels on average (docs/results.md, "Preprocessing"). `FramePreprocessor` is the same
-function for a stream, into buffers it keeps (the deployed Predictor).
+levels on average (docs/results.md, "Preprocessing"). `data.resize = "bilinear"` is one
+bilinear step instead: a quarter of that cost again (it reads about 2 of every 6 rows and
+columns, so fine texture aliases), for targets where the resize rivals the model.
+`FramePreprocessor` is the same function for a stream, into buffers it keeps (the deployed
+Predictor).
 
 A recording's frames are decoded once into the frame store (edgetraj.data.frame_store: one
 memory-mapped .npy per recording and size, keyed by the table, the images' sizes and mtimes,
@@ -26,18 +29,35 @@ import numpy as np
 
 from edgetraj.errors import EdgetrajError
 
+# data.resize: how a camera frame becomes the model's input (the config's and every
+# exported file's: ModelSpec.resize)
+RESIZES = ("halvings", "bilinear")
+DEFAULT_RESIZE = "halvings"
 
-def preprocess_frame(bgr: np.ndarray, width: int, height: int, source: str = "frame") -> np.ndarray:
+
+def preprocess_frame(bgr: np.ndarray, width: int, height: int, source: str = "frame",
+                     resize: str = DEFAULT_RESIZE) -> np.ndarray:
     """An OpenCV BGR image (any size, 3 channels, uint8) -> RGB uint8 (height, width, 3)."""
-    return FramePreprocessor(width, height)(bgr, source)
+    return FramePreprocessor(width, height, resize)(bgr, source)
 
 
-def resize_steps(src_width: int, src_height: int, width: int, height: int) -> list[tuple]:
+def check_resize(resize: str, source: str = "data.resize") -> str:
+    if resize not in RESIZES:
+        raise EdgetrajError(f"{source}: unknown resize {resize!r} (one of: "
+                            f"{', '.join(RESIZES)})")
+    return resize
+
+
+def resize_steps(src_width: int, src_height: int, width: int, height: int,
+                 resize: str = DEFAULT_RESIZE) -> list[tuple]:
     """The resizes `preprocess_frame` makes: ((width, height), OpenCV interpolation) each.
     (INTER_LINEAR_EXACT gives the same bytes at exactly 2x, but measured no faster on a cold
     800x600 frame, whose reading is the cost: docs/bench.md, issue 23.)"""
     import cv2
 
+    if check_resize(resize) == "bilinear":
+        return [] if (src_width, src_height) == (width, height) else \
+            [((width, height), cv2.INTER_LINEAR)]
     steps, w, h = [], src_width, src_height
     while w >= 2 * width and h >= 2 * height:
         w, h = w // 2, h // 2
@@ -52,8 +72,8 @@ class FramePreprocessor:
     the first frame of a size, and the RGB result into `out` if given (the Predictor passes
     its model input buffer), so a frame allocates nothing (the Predictor's push)."""
 
-    def __init__(self, width: int, height: int):
-        self.width, self.height = width, height
+    def __init__(self, width: int, height: int, resize: str = DEFAULT_RESIZE):
+        self.width, self.height, self.resize = width, height, check_resize(resize)
         self._shape: tuple | None = None
         self._steps: list[tuple] = []
 
@@ -69,7 +89,8 @@ class FramePreprocessor:
             check_frame_size(bgr.shape[1], bgr.shape[0], source)
             self._steps = [(size, interp, np.empty((size[1], size[0], 3), np.uint8))
                            for size, interp in resize_steps(bgr.shape[1], bgr.shape[0],
-                                                            self.width, self.height)]
+                                                            self.width, self.height,
+                                                            self.resize)]
             self._shape = bgr.shape
         for size, interp, buf in self._steps:
             bgr = cv2.resize(bgr, size, dst=buf, interpolation=interp)
@@ -107,14 +128,15 @@ def decode_frame(path: Path, row: int | None = None) -> np.ndarray:
 
 
 def read_frame(path: Path, width: int, height: int, row: int | None = None,
-               first_size: tuple[int, int] | None = None) -> np.ndarray:
+               first_size: tuple[int, int] | None = None,
+               resize: str = DEFAULT_RESIZE) -> np.ndarray:
     """An image file as the model sees it; `first_size`: the recording's first frame's
     (width, height), which this one must match."""
     img = decode_frame(path, row)
     where = f"{path}" + (f" (row {row})" if row is not None else "")
     if first_size is not None:
         check_same_size(img, first_size, where)
-    return preprocess_frame(img, width, height, where)
+    return preprocess_frame(img, width, height, where, resize)
 
 
 def cache_dir() -> Path:
@@ -122,11 +144,11 @@ def cache_dir() -> Path:
 
 
 def load_frames(rec, width: int, height: int, progress: bool = False,
-                use_cache: bool = True) -> np.ndarray:
+                use_cache: bool = True, resize: str = DEFAULT_RESIZE) -> np.ndarray:
     """All frames of a recording as (N, height, width, 3) uint8 RGB: with `use_cache`, a
     read-only memory map of its frame store entry (built on first use), else decoded in RAM."""
     from edgetraj.data import frame_store
 
     if use_cache:
-        return frame_store.open_frames(rec, width, height, progress=progress)
-    return frame_store.decode_frames(rec, width, height, progress=progress)
+        return frame_store.open_frames(rec, width, height, progress=progress, resize=resize)
+    return frame_store.decode_frames(rec, width, height, progress=progress, resize=resize)

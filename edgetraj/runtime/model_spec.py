@@ -121,6 +121,12 @@ class ModelSpec:
         return stem_frames(self.config)
 
     @property
+    def resize(self) -> str:
+        """How the training frames were resized (data.resize; files exported before it
+        existed were made by "halvings")."""
+        return str(self.config.get("data", {}).get("resize", "halvings"))
+
+    @property
     def window_frames(self) -> int:
         """Frames a window model takes: n_past, and one more before them for the pair stem."""
         return self.n_past + self.stem_frames - 1

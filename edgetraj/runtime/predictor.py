@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from edgetraj.data.camera import IMAGE_HEIGHT, IMAGE_WIDTH
-from edgetraj.data.frames import FramePreprocessor
+from edgetraj.data.frames import FramePreprocessor, check_resize
 from edgetraj.errors import EdgetrajError
 from edgetraj.runtime.model_spec import (
     FEATURES,
@@ -167,7 +167,9 @@ class Predictor:
             self.models = [openvino_request(p, feed, threads)
                            for p, feed in zip(paths, feeds, strict=True)]
             self.sessions = []
-        self._preprocess = FramePreprocessor(self.width, self.height)
+        self.resize = check_resize(self.spec.resize, f"{self.spec.source}: {PREFIX}config "
+                                   "data.resize")
+        self._preprocess = FramePreprocessor(self.width, self.height, self.resize)
         self.reset()
 
     @property
