@@ -17,7 +17,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from edgetraj.data.frames import RESIZES
+from edgetraj.data.frames import DEFAULT_RESIZE, RESIZES
 from edgetraj.errors import EdgetrajError
 
 
@@ -36,7 +36,7 @@ class DataConfig:
     # How: "halvings" (area halvings, then one bilinear step) or "bilinear" (one bilinear
     # step, a quarter of the cost on a camera frame, aliases fine texture): data/frames.py,
     # and the trade-off in docs/results.md ("Preprocessing").
-    resize: str = "halvings"
+    resize: str = DEFAULT_RESIZE
     # 60/20/20 by contiguous time blocks; the recording is cut into `split_blocks` chunks,
     # each split 60/20/20 in time order, so every split sees the whole route while no window
     # straddles a boundary (windows that would are dropped: no leakage).
