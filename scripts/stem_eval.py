@@ -1,6 +1,7 @@
 """Issue 22's measurement, per trained run: test ADE and the speed error (RMS of the speed
 implied by the first predicted step, eval.metrics.speed_rmse) of the model and of the
-constant-velocity and constant-turn-rate baselines on the same test windows; with --int8,
+kinematic baselines on the same test windows, the stopping windows' ADE and missed stops
+(eval.safety); with --int8,
 the run is exported (FP32 + INT8 window, edgetraj.export) and the INT8 ADE is added.
 One JSON line per run on stdout; the table in docs/results.md ("A motion-aware stem").
 
@@ -19,6 +20,7 @@ import numpy as np
 from edgetraj.data.dataset import load_dataset, run_recordings
 from edgetraj.eval import metrics
 from edgetraj.eval.baselines import all_baselines
+from edgetraj.eval.safety import stop_metrics
 from edgetraj.train.loop import load_run, predict
 
 
@@ -36,9 +38,17 @@ def measure(run: Path, int8_root: Path | None = None) -> dict:
            "data": [str(p) for p in data], "test_windows": len(w),
            "best_epoch": meta.get("best_epoch"),
            "ade_m": metrics.ade(pred, w.target), "speed_rmse_ms": metrics.speed_rmse(pred, w.target, dt)}
-    for name, key in (("constant_velocity", "cv"), ("constant_turn_rate", "ctrv")):
+    stops = stop_metrics(pred, w)
+    out |= {"resize": cfg.data.resize, "prior": cfg.model.prior, "fde_m": metrics.fde(pred, w.target),
+            "stopping_ade_m": stops["ade_m"], "missed_stop_rate": stops["missed_stop_rate"]}
+    for name, key in (("constant_velocity", "cv"), ("constant_turn_rate", "ctrv"),
+                      ("constant_turn_rate_odometry", "ctrv_odo"),
+                      ("constant_curvature_acceleration_odometry", "cca_odo")):
+        if name not in base:
+            continue
         out[f"{key}_ade_m"] = metrics.ade(base[name], w.target)
         out[f"{key}_speed_rmse_ms"] = metrics.speed_rmse(base[name], w.target, dt)
+        out[f"{key}_stopping_ade_m"] = stop_metrics(base[name], w)["ade_m"]
     if int8_root is not None:
         from edgetraj.export.pipeline import export_run
 
