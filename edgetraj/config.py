@@ -33,9 +33,9 @@ class DataConfig:
     # Model input: frames resized once from 800x600, keeping 4:3.
     image_width: int = 128
     image_height: int = 96
-    # How: "halvings" (area halvings, then one bilinear step) or "bilinear" (one bilinear
-    # step, a quarter of the cost on a camera frame, aliases fine texture): data/frames.py,
-    # and the trade-off in docs/results.md ("Preprocessing").
+    # How: "bilinear" (one bilinear step, a quarter of the averaging resize's cost on a
+    # camera frame) or "halvings" (area halvings, then one bilinear step): data/frames.py;
+    # the trade-off, within seed noise on both levels, in docs/results.md ("Preprocessing").
     resize: str = DEFAULT_RESIZE
     # 60/20/20 by contiguous time blocks; the recording is cut into `split_blocks` chunks,
     # each split 60/20/20 in time order, so every split sees the whole route while no window

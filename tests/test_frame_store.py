@@ -47,15 +47,15 @@ def test_each_resize_has_its_own_entry(synthetic_recording, tmp_path):
     """data.resize is part of the key: a bilinear entry is never read as the halvings' one,
     and a dataset of that config reads the bilinear bytes."""
     rec = load_recording(synthetic_recording)
-    halvings, _ = ensure_entry(rec, W, H, root=tmp_path)
+    halvings, _ = ensure_entry(rec, W, H, root=tmp_path, resize="halvings")
     bilinear, built = ensure_entry(rec, W, H, root=tmp_path, resize="bilinear")
     assert built and len(list(tmp_path.glob("*.npy"))) == 2
     np.testing.assert_array_equal(bilinear[3], read_frame(rec.image_path(3), W, H,
                                                           resize="bilinear"))
     assert not np.array_equal(bilinear, halvings)
-    ds = load_dataset([synthetic_recording], tiny_config("data.resize=bilinear").data)
+    ds = load_dataset([synthetic_recording], tiny_config("data.resize=halvings").data)
     np.testing.assert_array_equal(ds.frames[5], read_frame(rec.image_path(5), *ds_size(ds),
-                                                           resize="bilinear"))
+                                                           resize="halvings"))
 
 
 def ds_size(ds) -> tuple[int, int]:

@@ -111,8 +111,9 @@ def make_streaming_pair(folder: Path, n=N, odometry=False, cfg=None) -> tuple[Pa
 
 
 def expected_rb(frames_bgr) -> np.ndarray:
-    """What the hand-built graphs must return: per frame, mean R and mean B of the model input."""
-    rgb = [preprocess_frame(f, W, H).astype(np.float64) for f in frames_bgr]
+    """What the hand-built graphs must return: per frame, mean R and mean B of the model input
+    (their config has no data.resize: the Predictor resizes them as older files, by halvings)."""
+    rgb = [preprocess_frame(f, W, H, resize="halvings").astype(np.float64) for f in frames_bgr]
     return np.array([[im[..., 0].mean(), im[..., 2].mean()] for im in rgb])
 
 
@@ -526,11 +527,11 @@ def _reference_preprocess(bgr, width, height):
 def test_frame_preprocessor_gives_preprocess_frames_bytes_into_its_buffers(size):
     from edgetraj.data.frames import FramePreprocessor
 
-    pre = FramePreprocessor(128, 96)
+    pre = FramePreprocessor(128, 96, "halvings")
     out = np.zeros((96, 128, 3), np.uint8)
     for k, frame in enumerate(random_frames(3, seed=7, size=size[::-1])):
         want = _reference_preprocess(frame, 128, 96)
-        np.testing.assert_array_equal(preprocess_frame(frame, 128, 96), want)
+        np.testing.assert_array_equal(preprocess_frame(frame, 128, 96, resize="halvings"), want)
         got = pre(frame, out=out) if k % 2 else pre(frame)
         np.testing.assert_array_equal(got, want)
         if k % 2:
@@ -552,7 +553,7 @@ def test_bilinear_resize_is_one_linear_step_and_a_model_trained_so_gets_it(tmp_p
     want = cv2.cvtColor(cv2.resize(frames[0], (W, H), interpolation=cv2.INTER_LINEAR),
                         cv2.COLOR_BGR2RGB)
     np.testing.assert_array_equal(lin[0], want)
-    assert not np.array_equal(lin[0], preprocess_frame(frames[0], W, H))  # not the halvings
+    assert not np.array_equal(lin[0], preprocess_frame(frames[0], W, H, resize="halvings"))
     cfg = _config()
     cfg["data"]["resize"] = "bilinear"
     p = Predictor(make_window_model(tmp_path / "bilinear.onnx", cfg=cfg))

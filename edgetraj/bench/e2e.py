@@ -16,6 +16,7 @@ from pathlib import Path
 
 from edgetraj.bench.inputs import InputPool
 from edgetraj.bench.timing import Runner
+from edgetraj.data.frames import DEFAULT_RESIZE
 from edgetraj.runtime.openvino_session import OPENVINO_SETTLE_S
 
 E2E_GOAL_RATIO = 1.3  # push p50 / model-alone p50 (issue 23)
@@ -64,13 +65,13 @@ def e2e_runner(model, threads: int, pool: InputPool, spinning: bool,
 
 
 def preprocess_runner(width: int, height: int, camera: tuple[int, int],
-                      pool: InputPool, resize: str = "halvings") -> Runner:
+                      pool: InputPool, resize: str = DEFAULT_RESIZE) -> Runner:
     """`preprocess_frame` alone on the same camera frames: the push's preprocessing share."""
     from edgetraj.data.frames import preprocess_frame
 
     frames = pool.camera_frames(camera[1], camera[0])
     return Runner(f"preprocess_frame {camera[0]}x{camera[1]} -> {width}x{height}"
-                  + ("" if resize == "halvings" else f" ({resize})"), "preprocess",
+                  + ("" if resize == DEFAULT_RESIZE else f" ({resize})"), "preprocess",
                   lambda i: preprocess_frame(frames[i], width, height, resize=resize), {
                       "function": "edgetraj.data.frames.preprocess_frame", "resize": resize,
                       "camera_frame_shape": [camera[1], camera[0], 3],

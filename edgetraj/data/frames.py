@@ -4,14 +4,15 @@
 and the torch-free runtime all call it, so a deployed model gets exactly the pixels it was
 trained on. One rule for the camera's frames everywhere (train, export, predict): any 4:3
 size is accepted and resized here (`check_frame_size`), and all frames of one recording
-must share one size (`decode_frame` callers compare against the first). Resizing averages
-(a plain 6x subsample would alias thin lane markings away): halvings by area while the frame
-is at least twice the target, then one bilinear step of less than 2x, where every source
-pixel still contributes. That is OpenCV's fast path: 800x600 -> 128x96 costs about a seventh
-of a direct INTER_AREA at the non-integer factor 6.25, and differs from it by 0.06 grey
-levels on average (docs/results.md, "Preprocessing"). `data.resize = "bilinear"` is one
-bilinear step instead: a quarter of that cost again (it reads about 2 of every 6 rows and
-columns, so fine texture aliases), for targets where the resize rivals the model.
+must share one size (`decode_frame` callers compare against the first). `data.resize`
+says how: "bilinear" (the default) is one bilinear step straight to the model's size. It
+reads about 2 of every 6 rows and columns of an 800x600 frame, so it costs about a quarter
+of the averaging resize and aliases fine texture; measured on 3 seeds of Level 1 and Level
+2 the models trained on it are within seed noise of the averaging one's (docs/results.md,
+"Preprocessing"). "halvings" averages: halvings by area while the frame is at least twice
+the target, then one bilinear step of less than 2x, where every source pixel still
+contributes (OpenCV's fast path; a seventh of a direct INTER_AREA at the factor 6.25).
+Files exported before data.resize existed were trained on "halvings" and keep it.
 `FramePreprocessor` is the same function for a stream, into buffers it keeps (the deployed
 Predictor).
 
@@ -32,7 +33,9 @@ from edgetraj.errors import EdgetrajError
 # data.resize: how a camera frame becomes the model's input (the config's and every
 # exported file's: ModelSpec.resize)
 RESIZES = ("halvings", "bilinear")
-DEFAULT_RESIZE = "halvings"
+DEFAULT_RESIZE = "bilinear"
+# what files exported before data.resize existed were trained on
+LEGACY_RESIZE = "halvings"
 
 
 def preprocess_frame(bgr: np.ndarray, width: int, height: int, source: str = "frame",

@@ -20,6 +20,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from edgetraj.data.frames import LEGACY_RESIZE
 from edgetraj.errors import EdgetrajError
 
 PREFIX = "edgetraj."
@@ -124,7 +125,7 @@ class ModelSpec:
     def resize(self) -> str:
         """How the training frames were resized (data.resize; files exported before it
         existed were made by "halvings")."""
-        return str(self.config.get("data", {}).get("resize", "halvings"))
+        return str(self.config.get("data", {}).get("resize", LEGACY_RESIZE))
 
     @property
     def window_frames(self) -> int:
