@@ -142,6 +142,11 @@ class TrainConfig:
     # own batch (torch DDP's default), rank 0's running statistics broadcast before each
     # forward: faster on 2 cores, but no longer one process's curve (docs/scale.md).
     ddp_batchnorm: str = "synced"
+    # The training step's arithmetic: "fp32", or "bf16" (torch's CPU autocast: convs, linear
+    # layers and the LSTM in bfloat16, weights, optimizer and loss in fp32). bf16 pays on CPUs
+    # with AMX or AVX512-BF16 and is emulated, slower, elsewhere. Validation, evaluation and
+    # export stay fp32 (docs/results.md, "Training in bf16").
+    precision: str = "fp32"
 
 
 @dataclass
@@ -298,6 +303,7 @@ def validate(cfg: Config) -> None:
         (t.lr_schedule in ("constant", "cosine"), "train.lr_schedule must be constant or cosine"),
         (t.optimizer in ("adam", "nadam"), "train.optimizer must be adam or nadam"),
         (t.ddp_batchnorm in ("synced", "local"), "train.ddp_batchnorm must be synced or local"),
+        (t.precision in ("fp32", "bf16"), "train.precision must be fp32 or bf16"),
     ]
     for ok, msg in checks:
         if not ok:

@@ -354,6 +354,7 @@ def test_cca_prior_is_the_cca_baseline_and_stops_a_braking_car():
     (["train.stop_weight_from_epoch=0"], "stop_weight_from_epoch must be >= 1"),
     (["train.overshoot_weight=0"], "overshoot_weight must be > 0"),
     (["train.target_norm=global"], "target_norm must be"),
+    (["train.precision=fp16"], "precision must be fp32 or bf16"),
 ])
 def test_bad_settings_are_refused(overrides, message):
     with pytest.raises(EdgetrajError, match=message):
@@ -471,6 +472,21 @@ def test_a_weight_of_1_is_exactly_the_plain_mse_run(plain_one_epoch, synthetic_r
     assert (tmp_path / "one" / "model.safetensors").read_bytes() \
         == (plain_one_epoch / "model.safetensors").read_bytes()
     assert _without_seconds(_metrics(tmp_path / "one")) == _without_seconds(_metrics(plain_one_epoch))
+
+
+def test_bf16_trains_the_same_run_in_other_arithmetic(plain_one_epoch, synthetic_recording,
+                                                     tmp_path):
+    """train.precision = bf16: the step runs under bf16 autocast, so the epoch's loss is not
+    the fp32 run's bytes but stays close to it; the weights saved are fp32 all the same."""
+    from safetensors.numpy import load_file
+
+    train_tiny(synthetic_recording, tmp_path / "bf16", "train.epochs=1", "train.precision=bf16")
+    loss = float(_metrics(tmp_path / "bf16")[0]["train_loss"])
+    plain = float(_metrics(plain_one_epoch)[0]["train_loss"])
+    assert loss != plain
+    assert loss == pytest.approx(plain, rel=0.05)
+    weights = load_file(str(tmp_path / "bf16" / "model.safetensors"))
+    assert {str(v.dtype) for v in weights.values()} <= {"float32", "int64"}
 
 
 def test_stop_weight_weighs_the_stopping_windows(synthetic_recording, tmp_path):

@@ -329,11 +329,12 @@ def _train_epoch(model: TrajectoryNet, opt, ds: Dataset, tr: Windows, cfg: Confi
             mine, scale = ddp.prepare_batch(tr.frame_idx, idx, weights if stop_weighted else None)
         frames, index, odo, target = batch_tensors(ds, tr, mine, cfg.train.augment_shift_px, rng,
                                                    pair=model.encoder.pair)
-        if ddp is None:
-            out_n = model.forward_shared(frames, index, odo)
-        else:
-            out_n = net(frames, index, odo)
-        loss = batch_loss(model, out_n, target, cfg.train.overshoot_weight,
+        with torch.autocast("cpu", torch.bfloat16, enabled=cfg.train.precision == "bf16"):
+            if ddp is None:
+                out_n = model.forward_shared(frames, index, odo)
+            else:
+                out_n = net(frames, index, odo)
+        loss = batch_loss(model, out_n.float(), target, cfg.train.overshoot_weight,
                           torch.from_numpy(weights[mine]) if stop_weighted else None)
         opt.zero_grad()
         (loss if ddp is None else loss * scale).backward()
