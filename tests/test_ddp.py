@@ -311,6 +311,37 @@ def test_synced_batchnorm_is_batchnorm_on_one_rank(tmp_path):
         dist.destroy_process_group()
 
 
+def test_synced_batchnorm_keeps_bf16_statistics_in_fp32(tmp_path):
+    """train.precision = bf16: a bf16 activation is normalised with fp32 statistics, as the
+    same values in fp32 would be, and the parameter gradients are fp32."""
+    import torch
+    import torch.distributed as dist
+    from torch import nn
+
+    from edgetraj.train.ddp import SyncedBatchNorm2d, _FrameWeights
+
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'pg'}", rank=0,
+                            world_size=1)
+    try:
+        x = (torch.randn(4, 8, 6, 6, generator=torch.Generator().manual_seed(0)) * 3 + 200)
+        x = x.bfloat16()
+        outs = []
+        for value in (x, x.float()):
+            bn = nn.BatchNorm2d(8)
+            bn.__class__ = SyncedBatchNorm2d
+            bn.frame_weights = _FrameWeights(torch.ones(4))
+            with torch.autocast("cpu", torch.bfloat16):
+                y = bn(value)
+            y.sum().backward()
+            outs.append((y, bn.weight.grad, bn.running_mean))
+        (y_bf16, grad, mean), (y_fp32, _, mean_fp32) = outs
+        assert y_bf16.dtype == grad.dtype == torch.float32
+        torch.testing.assert_close(y_bf16, y_fp32)
+        torch.testing.assert_close(mean, mean_fp32)
+    finally:
+        dist.destroy_process_group()
+
+
 def _train_args(rec, out, *extra):
     return ["train", "--data", str(rec), "--out", str(out), "--quiet", *extra]
 

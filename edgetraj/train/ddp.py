@@ -43,6 +43,10 @@ class SyncedBatchNorm2d(nn.BatchNorm2d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training:
             return super().forward(x)
+        # under train.precision = bf16 the statistics and their all-reduce stay in fp32, as
+        # torch's BatchNorm2d keeps them (a bf16 sum of 10^5 pixels loses the mean's digits)
+        if x.dtype in (torch.bfloat16, torch.float16):
+            x = x.float()
         w = self.frame_weights.weights.to(x.dtype)
         y, mean, var, n = _SyncedBatchNorm.apply(x, self.weight, self.bias, w, self.eps)
         with torch.no_grad():
