@@ -243,7 +243,7 @@ def comparison_lines(results: list[dict]) -> list[str]:
 def cross_check_lines(checks: list[dict]) -> list[str]:
     lines = ["Both columns of OpenVINO's time are request.latency, the time inside OpenVINO "
              "(what benchmark_app reports); bench's wall-clock p50 adds the Python call "
-             "(copy in, start_async/wait), shown as its own ratio and overhead.", "",
+             "(copy in, infer()), shown as its own ratio and overhead.", "",
              "| model | bench request.latency p50 ms per repeat | benchmark_app median ms per "
              "repeat | ratio per repeat | median ratio | within 10 % | bench wall p50 / app, "
              "median | call overhead ms, median | min / min, median |",

@@ -209,8 +209,9 @@ def test_openvino_compiles_static_shapes_and_infers_on_shared_tensors(models):
     recording = RecordingRequest(req.request)
     req.request = recording
     y = runner.step(3)
-    # run on the tensors set once: no inputs passed, so no dict converted per call
-    assert recording.calls == [("start_async", (), {})]
+    # run on the tensors set once: no inputs passed, so no dict converted per call; a
+    # synchronous infer() as benchmark_app -api sync (docs/bench.md, "The cross-check")
+    assert recording.calls == [("infer", (), {"share_outputs": True, "decode_strings": False})]
     tensor = req.request.get_tensor("frames").data
     assert np.shares_memory(tensor, req.inputs["frames"])
     np.testing.assert_array_equal(tensor, pool.windows(tuple(tensor.shape))[3])

@@ -106,7 +106,7 @@ def openvino_runner(path, threads: int, batch: int, pool: InputPool, hint: str =
                       "precision": meta.get("edgetraj.precision"), "openvino": ov.__version__,
                       "hint": used, "hint_choice": why, "config": compile_config(threads, used),
                       "feed": "shared input and output tensors set once; data copied in, "
-                              "start_async() + wait() without inputs",
+                              "infer() without inputs (as benchmark_app -api sync)",
                       **{k.lower(): compiled_property(compiled, k) for k in CONFIG_KEYS},
                       "settle_after_ms": OPENVINO_SETTLE_S * 1e3},
                   settle_s=OPENVINO_SETTLE_S, handle=req, own_ms=own_ms)

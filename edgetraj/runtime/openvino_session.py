@@ -67,11 +67,11 @@ class OpenVINORequest:
     the input buffers and runs the request without passing inputs; the outputs land in
     `self.outputs`.
 
-    Why not `request.infer(...)` and `get_tensor(...).data`: on the INT8 step model (0.95 ms
-    inside OpenVINO) infer() with the output dict it builds cost 46 us of Python around the
-    run, reading three outputs through get_tensor 30 us more; start_async() + wait() on
-    bound buffers costs 31 us (1000 rounds each, interleaved). benchmark_app reports the
-    request's own latency, which has none of it."""
+    The run is a synchronous infer() with no inputs and shared outputs, as benchmark_app
+    -api sync runs it: start_async() + wait() costs about as much Python around the call,
+    but in a fresh process its request.latency was 1.05-1.20x benchmark_app's on all six
+    models tried, where infer() was within 3 % (benchmarks/probe_openvino_gap.py,
+    docs/bench.md). The outputs are read from the bound buffers, not from infer()'s dict."""
 
     def __init__(self, compiled, first_feed: dict[str, np.ndarray]):
         import openvino as ov
@@ -96,8 +96,7 @@ class OpenVINORequest:
         """Copy `feed` into the input buffers, run; the output buffers in graph order."""
         for name, value in feed.items():
             np.copyto(self.inputs[name], value)
-        self.request.start_async()
-        self.request.wait()
+        self.request.infer(share_outputs=True, decode_strings=False)
         return self._output_list
 
 
