@@ -60,8 +60,8 @@ def child(spec: dict) -> None:
 def real_feed(model: Path, data: str | None, out: Path) -> dict:
     """bench's first pool entry for `model` (its shapes at batch 1), saved to `out`."""
     from edgetraj.bench.inputs import InputPool
-    from edgetraj.bench.runners import step_feeds, window_feeds
     from edgetraj.bench.model_info import metadata
+    from edgetraj.bench.runners import step_feeds, window_feeds
     from edgetraj.runtime.session import make_session
 
     sess = make_session(model, threads=1, optimization="disable")
