@@ -43,8 +43,8 @@ class SyncedBatchNorm2d(nn.BatchNorm2d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training:
             return super().forward(x)
-        # under train.precision = bf16 the statistics and their all-reduce stay in fp32, as
-        # torch's BatchNorm2d keeps them (a bf16 sum of 10^5 pixels loses the mean's digits)
+        # under train.precision = bf16: batch_norm refuses a bf16 input with fp32 parameters,
+        # and the statistics and their all-reduce stay fp32, as torch's BatchNorm2d keeps them
         if x.dtype in (torch.bfloat16, torch.float16):
             x = x.float()
         w = self.frame_weights.weights.to(x.dtype)
