@@ -46,6 +46,7 @@ def _step_timer(recording: Path, threads: int):
         batch_tensors,
         make_optimizer,
         set_determinism,
+        step_precision,
     )
     from edgetraj.train.model import build_model
 
@@ -60,7 +61,7 @@ def _step_timer(recording: Path, threads: int):
         idx = batch_order(len(tr), cfg.train.batch_size, group, rng)[0]
         t0 = time.perf_counter()
         frames, index, odo, target = batch_tensors(ds, tr, idx)
-        with torch.autocast("cpu", torch.bfloat16, enabled=precision == "bf16"):
+        with step_precision(precision):
             out = model.forward_shared(frames, index, odo)
         loss = batch_loss(model, out.float(), target)
         opt.zero_grad()

@@ -24,6 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_peers import benchmark_app_ms  # noqa: E402
+
 WAYS = ("app", "sync-random", "async-random", "sync-real")
 
 
@@ -78,9 +82,6 @@ def real_feed(model: Path, data: str | None, out: Path) -> dict:
 def run_way(way: str, model: Path, shapes: dict, real: Path, args, cores) -> float:
     pin = dict(preexec_fn=lambda: os.sched_setaffinity(0, cores))
     if way == "app":
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        from bench_peers import benchmark_app_ms
-
         return benchmark_app_ms(model, shapes, args.threads, args.runs, cores)[0]["median"]
     call, fill = way.split("-")
     spec = {"model": str(model), "shapes": shapes, "threads": args.threads, "runs": args.runs,

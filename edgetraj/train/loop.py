@@ -329,7 +329,7 @@ def _train_epoch(model: TrajectoryNet, opt, ds: Dataset, tr: Windows, cfg: Confi
             mine, scale = ddp.prepare_batch(tr.frame_idx, idx, weights if stop_weighted else None)
         frames, index, odo, target = batch_tensors(ds, tr, mine, cfg.train.augment_shift_px, rng,
                                                    pair=model.encoder.pair)
-        with torch.autocast("cpu", torch.bfloat16, enabled=cfg.train.precision == "bf16"):
+        with step_precision(cfg.train.precision):
             if ddp is None:
                 out_n = model.forward_shared(frames, index, odo)
             else:
@@ -347,6 +347,12 @@ def _train_epoch(model: TrajectoryNet, opt, ds: Dataset, tr: Windows, cfg: Confi
         total, passes = ddp.sum([total, float(passes)])
         passes = int(round(passes))
     return total / max(count, 1), passes
+
+
+def step_precision(precision: str):
+    """The training forward's arithmetic (train.precision): bf16 under torch's CPU autocast,
+    or fp32 as it is. The loss then takes the output as fp32."""
+    return torch.autocast("cpu", torch.bfloat16, enabled=precision == "bf16")
 
 
 def batch_loss(model: TrajectoryNet, out_n, target, overshoot_weight: float = 1.0,
