@@ -2,7 +2,7 @@
 model and the same calibration windows, latency and test-split ADE on both runtimes.
 
     .venv/bin/python benchmarks/bench_quant_peer.py [--frames 300] [--epochs 3] [--runs 300]
-        [--repeats 2] [--calib-samples 128] [--out benchmarks/results]
+        [--repeats 2] [--calib-samples 128] [--out benchmarks/results] [--keep DIR]
 
 1. trains the default architecture briefly on a synthetic drive (latency does not depend on
    training; ADE does, so the ADE figures show the mechanism, not the recipe's accuracy on
@@ -275,6 +275,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--run", type=Path, help="a trained run folder (default: train one)")
     ap.add_argument("--data", type=Path, help="with --run: its recording (800x600 frames)")
     ap.add_argument("--out", type=Path, default=_fixtures.ROOT / "benchmarks" / "results")
+    ap.add_argument("--keep", type=Path, metavar="DIR",
+                    help="keep the exports and NNCF files here (for bench_app_rounds.py)")
     args = ap.parse_args(argv)
     if (args.run is None) != (args.data is None):
         ap.error("--run and --data go together")
@@ -282,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     from edgetraj.atomic import write_json, write_text
 
     with tempfile.TemporaryDirectory(prefix="edgetraj-quant-peer-") as tmp:
-        work = Path(tmp)
+        work = args.keep or Path(tmp)
         if args.run:
             run, rec = args.run, args.data
         else:
