@@ -20,6 +20,7 @@ from edgetraj.data.dataset import load_dataset
 from edgetraj.data.frame_store import FrameStack, ensure_entry, open_frames, read_rows
 from edgetraj.data.frames import read_frame
 from edgetraj.data.recording import load_recording
+from edgetraj.errors import EdgetrajError
 
 W, H = 64, 48
 ROOT = Path(__file__).resolve().parents[1]
@@ -122,6 +123,22 @@ def test_a_changed_image_is_a_new_entry(recording_copy, tmp_path):
     arr, built = ensure_entry(load_recording(recording_copy), W, H, root=tmp_path)
     assert built and len(list(tmp_path.glob("*.npy"))) == 2
     np.testing.assert_array_equal(arr[5], read_frame(img, W, H))
+
+
+def test_the_threaded_decode_is_the_loop_and_names_the_first_bad_row(recording_copy,
+                                                                     tmp_path, monkeypatch):
+    """Frames decode on several threads: every frame lands in its own row, and of two
+    corrupt frames the error names the earlier one, with no entry left behind."""
+    monkeypatch.setattr("edgetraj.data.frames.decode_threads", lambda: 3)
+    rec = load_recording(recording_copy)
+    arr, _ = ensure_entry(rec, W, H, root=tmp_path / "store")
+    loop = np.stack([read_frame(rec.image_path(i), W, H) for i in range(len(rec))])
+    np.testing.assert_array_equal(arr, loop)
+    for row in (9, 3):
+        (recording_copy / rec.image_names[row]).write_bytes(b"not a png")
+    with pytest.raises(EdgetrajError, match=rf"{rec.image_names[3]} \(row 3\): cannot decode"):
+        ensure_entry(load_recording(recording_copy), W, H, root=tmp_path / "store2")
+    assert not [p.name for p in (tmp_path / "store2").iterdir() if ".npy" in p.name]
 
 
 def _build_after(barrier, rec_dir: str, root: str, results) -> None:

@@ -42,6 +42,7 @@ from edgetraj.data.frames import (
     preprocess_frame,
     read_frame,
     resize_steps,
+    thread_map,
 )
 from edgetraj.errors import EdgetrajError
 
@@ -118,18 +119,16 @@ def _exclusive(lock: Path) -> Iterator[None]:
 
 def _decode_into(out: np.ndarray, rec, width: int, height: int, progress: bool,
                  resize: str) -> None:
-    idx = range(len(rec))
-    if progress:
-        from tqdm import tqdm
+    if len(rec) == 0:
+        return
+    img = decode_frame(rec.image_path(0), row=0)
+    first = (img.shape[1], img.shape[0])
 
-        idx = tqdm(idx, desc=f"frames {rec.root.name}", unit="frame", leave=False)
-    first = None
-    for i in idx:
-        if first is None:
-            img = decode_frame(rec.image_path(i), row=i)
-            first = (img.shape[1], img.shape[0])
+    def one(i: int) -> None:
         out[i] = read_frame(rec.image_path(i), width, height, row=i, first_size=first,
                             resize=resize)
+
+    thread_map(one, range(len(rec)), f"frames {rec.root.name}" if progress else None)
 
 
 def _build(rec, width: int, height: int, npy: Path, meta: Path, key: str,

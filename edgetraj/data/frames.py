@@ -24,6 +24,8 @@ the target size and the preprocessing code), so epochs and later runs never deco
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -140,6 +142,34 @@ def read_frame(path: Path, width: int, height: int, row: int | None = None,
     if first_size is not None:
         check_same_size(img, first_size, where)
     return preprocess_frame(img, width, height, where, resize)
+
+
+def decode_threads() -> int:
+    """Threads that decode a drive's frames: this process's cores, at most 8. PNG inflate and
+    OpenCV's resize release the GIL: on a 2-core host 2 threads take about half a loop's time
+    (benchmarks/bench_decode.py, docs/bench.md)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(8, cores))
+
+
+def thread_map(fn: Callable, items: Iterable, progress: str | None = None) -> list:
+    """[fn(x) for x in items] on decode_threads() threads, in order. The first item that
+    raises (in the items' order) raises here, and the items not started are dropped.
+    `progress`: a tqdm bar's label."""
+    items = list(items)
+    pool = ThreadPoolExecutor(decode_threads())
+    try:
+        results = pool.map(fn, items)
+        if progress is not None:
+            from tqdm import tqdm
+
+            results = tqdm(results, total=len(items), desc=progress, unit="frame", leave=False)
+        return list(results)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def cache_dir() -> Path:

@@ -6,6 +6,7 @@ from collections import Counter
 
 import numpy as np
 
+from edgetraj.data.frames import thread_map
 from edgetraj.data.recording import TAGS, Problem, load_recording
 
 STOPPED_MS = 0.1  # below this speed (m/s) the ego counts as standing
@@ -108,11 +109,12 @@ def _image_checks(rec, rows: list[int], quick: bool) -> tuple[list, list[Problem
         sizes.setdefault(size, []).append(i)
     step = max(1, len(rows) // 50) if quick else 1
     bad = set(unreadable)
-    for i in rows[::step]:
-        # a reduced decode still inflates the whole stream: truncation and corruption show
-        if i not in bad and cv2.imread(str(rec.image_path(i)),
-                                       cv2.IMREAD_REDUCED_GRAYSCALE_8) is None:
-            unreadable.append(i)
+    to_decode = [i for i in rows[::step] if i not in bad]
+    # a reduced decode still inflates the whole stream: truncation and corruption show
+    decoded = thread_map(lambda i: cv2.imread(str(rec.image_path(i)),
+                                              cv2.IMREAD_REDUCED_GRAYSCALE_8) is not None,
+                         to_decode)
+    unreadable += [i for i, ok in zip(to_decode, decoded, strict=True) if not ok]
     problems = _listed([_p("unreadable image", f"{rec.image_names[i]} cannot be decoded", i,
                            True) for i in sorted(unreadable)], "unreadable image")
     common = max(sizes, key=lambda s: len(sizes[s])) if sizes else None
