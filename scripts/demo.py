@@ -7,18 +7,16 @@
 The recommended model fuses the car's own speed and yaw rate and predicts a correction to a
 constant-curvature-and-acceleration extrapolation (docs/results.md): it is what we deploy.
 The paper's model sees images only; the demo shows it beside the other, on the same split.
-On the one default drive's 555 training windows the recommended model's correction learns
-nothing that holds on validation, and it loses to kinematics from odometry.
-EDGETRAJ_DEMO_DRIVES=4 trains both on four drives (seeds 0-3): about 13 minutes, and the
-recommended model then ties or beats the best baseline (docs/results.md, "The demo as it
-ships").
+The default data is four Level 1 drives (seeds 0-3; 2,220 training windows): on one drive's
+555 the correction learns nothing that holds on validation and loses to kinematics from
+odometry; on four it beats every baseline (docs/results.md, "The demo as it ships").
+EDGETRAJ_DEMO_DRIVES=1 is the quick version (about 2 minutes), with that loss to show.
 
 Each stage is the real `edgetraj` command in a subprocess. A user error or a crash (exit 2
 or 1) stops the script with that command's exit code; a failed verdict (exit 3: the INT8
 accuracy gate, over budget) is a result to show, so the script goes on, says so in the
 summary and exits 3 at the end. The summary is for a person to read.
-Everything goes under demo/ (recreated on every run). Takes about 5 minutes on 2 cores
-(one drive).
+Everything goes under demo/ (recreated on every run). Takes about 5½ minutes on 2 cores.
 """
 
 from __future__ import annotations
@@ -34,12 +32,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 OUT = Path(os.environ.get("EDGETRAJ_DEMO_DIR", ROOT / "demo"))
 EDGETRAJ = str(Path(sys.executable).with_name("edgetraj"))
-# Demo-sized training: the paper's ranges allow 10-40 epochs; 12 with early stopping fits
-# the 5-minute budget on 2 cores.
-TRAIN_SETTINGS = ["--set", "train.epochs=12", "--set", "train.patience=4"]
+# Demo-sized training (the paper's ranges allow 10-40 epochs). Batches made of runs of 3
+# consecutive windows encode their shared frames once: an epoch costs about half a plain
+# shuffle's, which is what fits four drives into the demo's time (docs/results.md).
+TRAIN_SETTINGS = ["--set", "train.window_group=3", "--set", "train.patience=3"]
 # The model to deploy on a car with speed and yaw rate on its bus (README, docs/results.md).
+# Decoupled weight decay: with Adam's coupled decay its correction to the prior stays on a
+# plateau for the first epochs (config.py says why).
 RECOMMENDED = ["--set", "model.odometry=true", "--set", "model.prior=cca",
-               "--set", "model.standstill_speed=0.1", "--set", "train.target_norm=shared"]
+               "--set", "model.standstill_speed=0.1", "--set", "train.target_norm=shared",
+               "--set", "train.decoupled_weight_decay=true", "--set", "train.epochs=10"]
+# The paper's model, as the paper trains it (Adam); its best epoch on four drives is the 3rd.
+PAPER = ["--set", "train.epochs=4"]
 EXIT_VERDICT_FAILED = 3  # edgetraj's exit code for a failed verdict (`edgetraj --help`)
 
 
@@ -63,7 +67,7 @@ def run(stage: str, args: list[str], timings: dict, capture_json: bool = False):
 def drive_seeds() -> tuple[int, ...]:
     """One Level 1 drive per seed, 0..EDGETRAJ_DEMO_DRIVES-1 (1000 frames and ~10 s of
     simulation each; the training time grows with them)."""
-    raw = os.environ.get("EDGETRAJ_DEMO_DRIVES", "1")
+    raw = os.environ.get("EDGETRAJ_DEMO_DRIVES", "4")
     if not raw.isdigit() or not 1 <= int(raw) <= 32:
         print(f"demo: EDGETRAJ_DEMO_DRIVES={raw!r}: expected a number of drives from 1 to 32",
               file=sys.stderr)
@@ -94,7 +98,7 @@ def main() -> None:
         timings)
     ev = run("evaluate", ["evaluate", "--run", str(run_dir), *data, "--json",
                           "--plot", str(OUT / "test_paths.png")], timings, capture_json=True)
-    run("train paper", ["train", *data, "--out", str(paper_dir), *TRAIN_SETTINGS], timings)
+    run("train paper", ["train", *data, "--out", str(paper_dir), *TRAIN_SETTINGS, *PAPER], timings)
     ev_paper = run("evaluate paper", ["evaluate", "--run", str(paper_dir), *data, "--json"],
                    timings, capture_json=True)
 
