@@ -144,7 +144,8 @@ class TrainConfig:
     ddp_batchnorm: str = "synced"
     # The training step's arithmetic: "fp32", or "bf16" (torch's CPU autocast: convs, linear
     # layers and the LSTM in bfloat16, weights, optimizer and loss in fp32). bf16 pays on CPUs
-    # with AMX or AVX512-BF16; elsewhere torch emulates it (not measured). Validation,
+    # with AMX or AVX512-BF16; elsewhere torch emulates it: a step 11x an fp32 one on an AVX2
+    # EPYC (benchmarks/results/window_group-epyc-avx2.md; train warns). Validation,
     # evaluation and export stay fp32 (docs/results.md, "Training in bf16").
     precision: str = "fp32"
 

@@ -489,6 +489,22 @@ def test_bf16_trains_the_same_run_in_other_arithmetic(plain_one_epoch, synthetic
     assert {str(v.dtype) for v in weights.values()} <= {"float32", "int64"}
 
 
+def test_bf16_warning_reads_the_cpu_flags(tmp_path):
+    """train warns about bf16 only where the flags say the CPU has no native bf16."""
+    from edgetraj.train.loop import cpu_has_bf16
+
+    def cpuinfo(flags: str) -> str:
+        f = tmp_path / flags.replace(" ", "_")
+        f.write_text(f"processor\t: 0\nmodel name\t: x\nflags\t\t: fpu {flags} sse2\n")
+        return str(f)
+
+    assert not cpu_has_bf16(cpuinfo("avx2 fma"))
+    assert not cpu_has_bf16(cpuinfo("avx512f avx512_vnni"))
+    assert cpu_has_bf16(cpuinfo("avx512f avx512_bf16"))
+    assert cpu_has_bf16(cpuinfo("amx_tile amx_bf16"))
+    assert cpu_has_bf16(str(tmp_path / "no-such-file"))
+
+
 def test_stop_weight_weighs_the_stopping_windows(synthetic_recording, tmp_path):
     """train.stop_weight: the loss is the mean over the train windows weighted stop_weight
     where the ego stops within the horizon (data/stops.py) and 1 elsewhere."""

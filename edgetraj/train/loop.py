@@ -182,6 +182,9 @@ def train_in_folder(folder: RunFolder, data_paths, cfg: Config, progress: bool, 
     weights = _stop_weights(tr, cfg.train.stop_weight).astype(np.float32)
     val_weights = _stop_weights(va, cfg.train.stop_weight)
     if writes:  # the data is ready: what a user waits for before the first epoch
+        if cfg.train.precision == "bf16" and not cpu_has_bf16():
+            log("train.precision=bf16: this CPU has neither AMX nor AVX512-BF16, so torch "
+                "emulates bf16 (a step measured 11x an fp32 one on an AVX2 CPU); fp32 is faster")
         log(f"training on {len(tr)} train / {len(va)} val windows of {len(ds.sources)} "
             f"recording(s)")
     bar, epochs = _epoch_range(state.start_epoch, cfg.train.epochs, progress)
@@ -347,6 +350,19 @@ def _train_epoch(model: TrajectoryNet, opt, ds: Dataset, tr: Windows, cfg: Confi
         total, passes = ddp.sum([total, float(passes)])
         passes = int(round(passes))
     return total / max(count, 1), passes
+
+
+def cpu_has_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """Whether the CPU computes bf16 natively (AMX or AVX512-BF16), from its flags; True where
+    they cannot be read (not Linux), so no warning is made up."""
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return bool({"amx_bf16", "avx512_bf16"} & set(line.split(":", 1)[1].split()))
+    except OSError:
+        pass
+    return True
 
 
 def step_precision(precision: str):
