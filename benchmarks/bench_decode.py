@@ -11,7 +11,6 @@ Without --data it decodes the test suite's synthetic 800x600 drive. Writes decod
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import tempfile
@@ -21,6 +20,7 @@ from pathlib import Path
 import _fixtures
 import numpy as np
 
+from edgetraj.atomic import write_json, write_text
 from edgetraj.bench.environment import cpu_info
 from edgetraj.data.frame_store import decode_frames
 from edgetraj.data.frames import decode_threads, read_frame
@@ -70,7 +70,7 @@ def main() -> None:
               "threaded_ms_per_frame": [1e3 * s / len(rec) for s in threaded_s],
               "ratio_threaded_loop": ratios, "ratio_median": statistics.median(ratios)}
     a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "decode.json").write_text(json.dumps(result, indent=1) + "\n")
+    write_json(a.out / "decode.json", result)
     lines = [f"# Decoding {len(rec)} frames of {data} to {W}x{H}",
              f"{result['cpu']} ({', '.join(result['flags'])}); {result['threads']} threads",
              "", "| round | loop ms/frame | threaded ms/frame | threaded / loop |",
@@ -79,7 +79,7 @@ def main() -> None:
               enumerate(zip(result["loop_ms_per_frame"], result["threaded_ms_per_frame"],
                             ratios, strict=True))]
     lines += ["", f"median threaded / loop: {result['ratio_median']:.2f}"]
-    (a.out / "decode.md").write_text("\n".join(lines) + "\n")
+    write_text(a.out / "decode.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
